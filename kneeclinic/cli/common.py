@@ -1,0 +1,92 @@
+"""What every subcommand shares: the data folder, plugin loading, options, and error reporting."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from kneeclinic.plugins import PluginRegistry, load_plugins
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+"""The command ran but what it did failed (a session faulted, a run was interrupted)."""
+EXIT_BAD_INPUT = 2
+"""Bad input: a malformed file, an unknown name, a bad participant ID. Nothing was written."""
+
+
+class CliError(Exception):
+    """A message for the user and an exit code; raised by subcommands, printed by main."""
+
+    def __init__(self, message: str, code: int = EXIT_BAD_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("sessions"),
+        help="the data folder: participants, session files, models, and plugins/ (default: sessions)",
+    )
+    parser.add_argument(
+        "--plugins-dir",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="load every *.py plugin in DIR (repeatable); <data dir>/plugins is always loaded",
+    )
+
+
+def registry_from(args: argparse.Namespace) -> PluginRegistry:
+    """Load every plugin; a plugin that failed to load is reported on stderr, never fatal."""
+    dirs: list[Path] = list(args.plugins_dir) + [args.data_dir / "plugins"]
+    for folder in args.plugins_dir:
+        if not folder.is_dir():
+            raise CliError(f"--plugins-dir {folder}: not a folder")
+    registry = load_plugins(dirs)
+    for error in registry.errors:
+        print(f"kneeclinic: plugin {error.source} failed to load: {error.message}", file=sys.stderr)
+    return registry
+
+
+def parse_options(pairs: Sequence[str], flag: str = "--option") -> dict[str, str]:
+    """``key=value`` pairs into a dict; a malformed pair names itself."""
+    options: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise CliError(f"{flag} {pair!r}: expected key=value")
+        options[key.strip()] = value.strip()
+    return options
+
+
+def print_json(data: Any) -> None:
+    print(json.dumps(data, indent=2, sort_keys=False, allow_nan=False, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def json_safe(value: Any) -> Any:
+    """Replace NaN and infinities by None so that the JSON is strict."""
+    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+Command = Callable[[argparse.Namespace], int]

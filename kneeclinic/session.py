@@ -1,0 +1,271 @@
+"""Assembling one session from its configuration, and running it into a session file.
+
+The same path serves ``kneeclinic run``, ``batch`` and the TUI:
+:func:`prepare_session` checks everything (participant ID, plugin names and options,
+protocol, safety limits) before anything is written, then measures or loads the
+calibration; :func:`run_prepared` creates the session file and runs the loop.
+"""
+
+from __future__ import annotations
+
+import platform
+import re
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import kneeclinic
+from kneeclinic.api import MODES, Controller, ControllerContext, Mode, Plant, PluginError, Reference
+from kneeclinic.calibration import Calibration, load_calibration, measure_calibration, save_calibration
+from kneeclinic.clock import FastClock, LoopClock, WallClock
+from kneeclinic.live import LiveBuffer
+from kneeclinic.plugins import PluginRegistry
+from kneeclinic.protocols import load_protocol
+from kneeclinic.runner import SessionResult, SessionRunner
+from kneeclinic.safety import SafetyLimits, SafetySupervisor
+from kneeclinic.store.ids import DataLayout, validate_participant_id
+from kneeclinic.store.session_file import SessionWriter
+
+
+class SessionSetupError(ValueError):
+    """The session cannot start as configured; the message says which setting and why."""
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Everything that defines one session; defaults are the paper's."""
+
+    participant: str
+    """Who is in the exoskeleton: a simulated preset (``P1``), ``random:SEED``, a parameter file, or an ID."""
+    mode: Mode = "passive"
+    plant: str = "simulated-leg"
+    plant_options: Mapping[str, Any] = field(default_factory=dict)
+    controller: str = "pid"
+    controller_options: Mapping[str, Any] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Options offered to both plant and controller (``--option key=value``); each must be known to one."""
+    protocol: str = "sine-0.20hz-90-120"
+    duration_s: float = 60.0
+    realtime: bool = False
+    speed: float = 1.0
+    seed: int = 0
+    data_dir: Path = Path("sessions")
+    out_dir: Path | None = None
+    participant_id: str | None = None
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    stop_after_fault_s: float | None = 1.0
+
+
+def derive_participant_id(participant: str) -> str:
+    """The pseudonymous storage ID for a participant spec: ``random:7`` -> ``random-7``, a file -> its stem."""
+    if participant.startswith("random:"):
+        return "random-" + participant.split(":", 1)[1]
+    if participant.endswith(".toml") or "/" in participant:
+        return re.sub(r"[^A-Za-z0-9_-]", "-", Path(participant).stem)[:32]
+    return participant
+
+
+@dataclass
+class PreparedSession:
+    """A checked, calibrated session, ready to run."""
+
+    config: SessionConfig
+    participant_id: str
+    plant: Plant
+    controller: Controller
+    reference: Reference
+    supervisor: SafetySupervisor
+    calibration: Calibration
+    calibration_source: str
+    path: Path
+    metadata: dict[str, Any]
+
+
+def _check_config(config: SessionConfig) -> None:
+    if config.mode not in MODES:
+        raise SessionSetupError(f"mode '{config.mode}' is not one of {', '.join(MODES)}")
+    if not (config.duration_s > 0 and np.isfinite(config.duration_s)):
+        raise SessionSetupError(f"duration {config.duration_s} s must be positive")
+    if not config.speed > 0:
+        raise SessionSetupError(f"speed {config.speed} must be positive")
+
+
+def prepare_session(config: SessionConfig, registry: PluginRegistry) -> PreparedSession:
+    """Check the whole configuration and calibrate; raises a clear error before writing anything."""
+    _check_config(config)
+    try:
+        participant_id = validate_participant_id(config.participant_id or derive_participant_id(config.participant))
+    except ValueError as exc:
+        raise SessionSetupError(str(exc)) from None
+    layout = DataLayout(config.data_dir)
+    reference = load_protocol(config.protocol, registry, search_dirs=[config.data_dir / "protocols"])
+
+    plant_options = {"participant": config.participant, **config.plant_options}
+    plant, plant_used = registry.make_plant(config.plant, plant_options, shared=config.options)
+    limits = config.safety
+    try:
+        limits.validate(plant.hard_limits_deg)
+    except ValueError as exc:
+        raise SessionSetupError(str(exc)) from None
+    ref_lo, ref_hi = reference.bounds_deg()
+    safe_lo, safe_hi = limits.safe_range_deg
+    if ref_lo < safe_lo or ref_hi > safe_hi:
+        raise SessionSetupError(
+            f"protocol '{config.protocol}' spans {ref_lo:.0f}-{ref_hi:.0f} deg, outside the participant's "
+            f"safe range {safe_lo:.0f}-{safe_hi:.0f} deg"
+        )
+    context = ControllerContext(safe_range_deg=limits.safe_range_deg)
+    controller, controller_used = registry.make_controller(
+        config.controller, config.controller_options, context, shared=config.options
+    )
+    unknown = sorted(set(config.options) - plant_used - controller_used)
+    if unknown:
+        raise SessionSetupError(
+            f"--option {', '.join(unknown)}: known to neither plant '{config.plant}' nor controller "
+            f"'{config.controller}' (prefix with plant. or controller. to address one)"
+        )
+
+    calibration_path = layout.calibration_path(participant_id)
+    if calibration_path.exists():
+        calibration = load_calibration(calibration_path)
+        calibration_source = str(calibration_path)
+    else:
+        calibration = measure_calibration(plant, seed=config.seed)
+        save_calibration(calibration, calibration_path)
+        calibration_source = "measured before this session"
+
+    started = datetime.now(timezone.utc).astimezone()
+    out_dir = config.out_dir if config.out_dir is not None else layout.sessions_dir(participant_id)
+    path = layout.new_session_path(participant_id, config.mode, config.controller, started, directory=out_dir)
+    supervisor = SafetySupervisor(
+        limits, hard_limits_deg=plant.hard_limits_deg, measures_pressure=plant.measures_pressure
+    )
+    metadata = _metadata(
+        config, registry, participant_id, reference, plant, controller, calibration, calibration_source, started
+    )
+    return PreparedSession(
+        config=config,
+        participant_id=participant_id,
+        plant=plant,
+        controller=controller,
+        reference=reference,
+        supervisor=supervisor,
+        calibration=calibration,
+        calibration_source=calibration_source,
+        path=path,
+        metadata=metadata,
+    )
+
+
+def _metadata(
+    config: SessionConfig,
+    registry: PluginRegistry,
+    participant_id: str,
+    reference: Reference,
+    plant: Plant,
+    controller: Controller,
+    calibration: Calibration,
+    calibration_source: str,
+    started: datetime,
+) -> dict[str, Any]:
+    limits = config.safety
+    return {
+        "participant": participant_id,
+        "mode": config.mode,
+        "start_time": started.isoformat(timespec="milliseconds"),
+        "duration_s_planned": config.duration_s,
+        "seed": config.seed,
+        "realtime": config.realtime,
+        "protocol": {"name": reference.name or config.protocol, "kind": reference.kind, "parameters": dict(reference.params)},
+        "controller": {"name": config.controller, "settings": controller.describe()},
+        "model": {"identity": "none"},
+        "plant": {"name": config.plant, "participant": config.participant, "settings": plant.describe()},
+        "calibration": {**calibration.to_dict(), "source": calibration_source},
+        "safety": {
+            "safe_range_deg": list(limits.safe_range_deg),
+            "margin_deg": limits.margin_deg,
+            "hard_limits_deg": list(plant.hard_limits_deg),
+            "max_slew_per_tick": limits.max_slew_per_tick,
+            "controller_budget_ms": limits.controller_budget_ms,
+        },
+        "software": {
+            "kneeclinic": kneeclinic.__version__,
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "numpy": np.__version__,
+        },
+        "plugins": {f"{reg.kind}:{reg.name}": f"{reg.version} ({reg.source})" for reg in registry.all()},
+    }
+
+
+def run_prepared(
+    prepared: PreparedSession,
+    *,
+    live: LiveBuffer | None = None,
+    clock: LoopClock | None = None,
+    on_runner: Any = None,
+) -> SessionResult:
+    """Create the session file, run the loop into it, and write the summary."""
+    config = prepared.config
+    if clock is None:
+        clock = WallClock(config.speed) if config.realtime else FastClock()
+    prepared.path.parent.mkdir(parents=True, exist_ok=True)
+    with SessionWriter.create(prepared.path, prepared.metadata) as writer:
+        runner = SessionRunner(
+            plant=prepared.plant,
+            controller=prepared.controller,
+            reference=prepared.reference,
+            mode=config.mode,
+            duration_s=config.duration_s,
+            supervisor=prepared.supervisor,
+            calibration=prepared.calibration,
+            recorder=writer,
+            clock=clock,
+            live=live,
+            stop_after_fault_s=config.stop_after_fault_s,
+            seed=config.seed,
+        )
+        if on_runner is not None:
+            on_runner(runner)
+        result = runner.run()
+        writer.close(summary_of(result))
+    return result
+
+
+def summary_of(result: SessionResult) -> dict[str, Any]:
+    """The figures stored in the file's summary and printed by ``run --json``."""
+    return {
+        "status": result.status,
+        "rmse_deg": result.rmse_deg,
+        "duration_s": result.duration_s,
+        "ticks": result.ticks,
+        "safety_events": result.safety_trips,
+        "tick_ms_p50": result.tick_ms_p50,
+        "tick_ms_p99": result.tick_ms_p99,
+        "wall_s": result.wall_s,
+        "error": result.error or "",
+    }
+
+
+def run_session(config: SessionConfig, registry: PluginRegistry, *, live: LiveBuffer | None = None) -> tuple[PreparedSession, SessionResult]:
+    """Prepare and run one session (the headless ``kneeclinic run``)."""
+    prepared = prepare_session(config, registry)
+    return prepared, run_prepared(prepared, live=live)
+
+
+__all__ = [
+    "PluginError",
+    "PreparedSession",
+    "SessionConfig",
+    "SessionSetupError",
+    "derive_participant_id",
+    "prepare_session",
+    "run_prepared",
+    "run_session",
+    "summary_of",
+]

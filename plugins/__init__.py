@@ -1,0 +1,1 @@
+"""The built-in kneeclinic plugins, registered through the `kneeclinic` entry-point group like any third-party plugin."""

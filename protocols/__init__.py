@@ -1,0 +1,1 @@
+"""The named reference-trajectory protocols, shipped as package data (TOML files)."""
