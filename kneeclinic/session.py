@@ -177,7 +177,7 @@ def _metadata(
     return {
         "participant": participant_id,
         "mode": config.mode,
-        "start_time": started.isoformat(timespec="milliseconds"),
+        "started_at": started.isoformat(timespec="milliseconds"),
         "duration_s_planned": config.duration_s,
         "seed": config.seed,
         "realtime": config.realtime,

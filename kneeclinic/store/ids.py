@@ -147,15 +147,18 @@ class DataLayout:
             stem += f"-{attempt}"
         return stem + self.SESSION_SUFFIX
 
-    def new_session_path(self, pid: str, mode: str, controller: str, started: datetime) -> Path:
+    def new_session_path(
+        self, pid: str, mode: str, controller: str, started: datetime, *, directory: Path | None = None
+    ) -> Path:
         """A session file path that does not exist yet, for example ``20261212T193000Z_passive_pid.h5``.
 
         When that name is taken (two sessions started within one second) a suffix
         ``-2``, ``-3``, ... is added. The check is advisory: another process could
         take the name before it is created, which is why ``SessionWriter.create``
         creates exclusively and :func:`kneeclinic.store.open_new_session` retries.
+        ``directory`` replaces the participant's sessions folder (``run --out DIR``).
         """
-        folder = self.sessions_dir(pid)
+        folder = self.sessions_dir(pid) if directory is None else Path(directory)
         attempt = 1
         while True:
             path = folder / self.session_name(mode, controller, started, attempt)

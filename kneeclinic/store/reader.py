@@ -39,7 +39,7 @@ from kneeclinic.store.schema import (
 __all__ = ["SessionFile", "SessionFileError", "Event", "summarise", "format_inspection"]
 
 
-class SessionFileError(Exception):
+class SessionFileError(ValueError):
     """A session file is missing, corrupt, truncated, not HDF5 or not a session file.
 
     The message names the file and what is wrong; ``path`` holds the file.
@@ -84,6 +84,11 @@ def _superblock_eof(head: bytes) -> int | None:
     base = int.from_bytes(head[12 : 12 + size], "little")
     eof = int.from_bytes(head[12 + 2 * size : 12 + 3 * size], "little")
     return base + eof
+
+
+def _flagged_open_for_write(head: bytes) -> bool:
+    """Whether a version 2/3 superblock says a writer has the file open (or had, and crashed)."""
+    return len(head) >= 12 and head.startswith(HDF5_SIGNATURE) and head[8] in (2, 3) and head[11] != 0
 
 
 def _check_not_truncated(path: Path) -> None:
@@ -156,8 +161,13 @@ def _open_h5(path: Path) -> h5py.File:
     except Exception as exc:  # h5py raises OSError, RuntimeError or ValueError by HDF5 error class
         text = str(exc)
     if "truncated" in text:
-        raise SessionFileError(path, f"the HDF5 file is truncated ({text})")
-    if "signature" in text or "superblock" in text:
+        with path.open("rb") as handle:
+            flagged = _flagged_open_for_write(handle.read(64))
+        if not flagged:
+            raise SessionFileError(path, f"the HDF5 file is truncated ({text})")
+        # A live writer may be between writing the superblock and extending the
+        # file: look again before calling it truncated.
+    elif "signature" in text or "superblock" in text:
         raise SessionFileError(path, f"not a readable HDF5 file (damaged superblock: {text})")
     _check_not_truncated(path)
     errors = [text]
@@ -244,7 +254,8 @@ class SessionFile:
             version = int(attrs.get("format_version", -1))
             if version < 1 or version > FORMAT_VERSION:
                 raise self._fail(
-                    f"session file format version {version} is not supported (this kneeclinic reads 1..{FORMAT_VERSION})"
+                    f"session file format version {version} is not supported "
+                    f"(this kneeclinic reads 1..{FORMAT_VERSION})"
                 )
             for group in ("meta", "control", "emg", "imu", "events", "summary"):
                 if group not in self._h5 or not isinstance(self._h5[group], h5py.Group):
@@ -259,6 +270,8 @@ class SessionFile:
 
     def _read(self, name: str) -> NDArray[Any]:
         """One dataset, refreshed to its current length, wrapped in SessionFileError on damage."""
+        if not self._h5.id.valid:
+            raise self._fail("the session file was closed before this part was read; open it again")
         try:
             ds = self._h5[name]
             if not isinstance(ds, h5py.Dataset):
@@ -451,8 +464,8 @@ def summarise(path: str | os.PathLike[str]) -> dict[str, Any]:
     duration_s, rmse_deg, n_ticks, events, safety_events, completed, and
     tick_ms_p50 / tick_ms_p99 (the controller's compute time). ``rmse_deg`` and
     ``duration_s`` come from the summary when the session completed, else they are
-    computed from the control stream (RMSE over armed ticks); ``rmse_deg`` is None
-    when it cannot be computed.
+    computed from the control stream (RMSE over armed ticks); likewise the tick
+    percentiles. A figure that cannot be computed (or is NaN) is None.
     """
     with SessionFile.open(path) as session:
         return _summarise_session(session)
@@ -487,9 +500,12 @@ def _summarise_session(session: SessionFile) -> dict[str, Any]:
         "events": len(events),
         "safety_events": sum(1 for e in events if e.kind not in NON_FAULT_EVENT_KINDS),
         "completed": session.completed,
-        "tick_ms_p50": float(np.percentile(finite_ms, 50)) if finite_ms.size else None,
-        "tick_ms_p99": float(np.percentile(finite_ms, 99)) if finite_ms.size else None,
     }
+    for key, q in (("tick_ms_p50", 50), ("tick_ms_p99", 99)):
+        if key in summary:
+            result[key] = _finite_or_none(summary[key])
+        else:
+            result[key] = float(np.percentile(finite_ms, q)) if finite_ms.size else None
     return result
 
 

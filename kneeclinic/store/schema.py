@@ -91,7 +91,9 @@ CONTROL_COLUMNS: tuple[ColumnSpec, ...] = (
     ),
     ColumnSpec("safety_state", "1", "Safety state: 0 = armed/running, 1 = safe state (-1 = not written).", dtype="i1"),
     ColumnSpec("controller_ms", "ms", "Controller compute time for this tick.", required=False),
-    ColumnSpec("tick_ms", "ms", "Whole tick compute time (sensors, EMG, controller, safety, recording).", required=False),
+    ColumnSpec(
+        "tick_ms", "ms", "Whole tick compute time (sensors, EMG, controller, safety, recording).", required=False
+    ),
     ColumnSpec(
         "deadline_slip_ms",
         "ms",

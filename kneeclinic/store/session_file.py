@@ -370,7 +370,8 @@ class SessionWriter:
         control_group.attrs["rate_hz"] = rates["control"]
         control_group.attrs["description"] = "One row per control tick; all columns have the same length."
         control_ds = {spec.name: make(control_group, spec, CHUNK_ROWS["control"], rates["control"]) for spec in specs}
-        control = _Stream(control_ds, {spec.name: spec for spec in specs}, capacity=min(max(flush_every_ticks + 1, 64), 4096))
+        capacity = min(max(flush_every_ticks + 1, 64), 4096)  # grows if a flush is ever late
+        control = _Stream(control_ds, {spec.name: spec for spec in specs}, capacity=capacity)
 
         emg_group = file.create_group("emg")
         emg_group.attrs.create("channels", np.array(EMG_CHANNELS, dtype=object), dtype=h5py.string_dtype("utf-8"))

@@ -118,7 +118,7 @@ class SessionScreen(Screen[None]):
                 prepared.plant.close()
                 return
             self.message = f"recording to {prepared.path}"
-            result = run_prepared(prepared, live=self.live, on_runner=self._attach)
+            result = run_prepared(prepared, live=self.live, on_runner=self._attach_runner)
             self.message = (
                 f"{result.status}: RMSE {result.rmse_deg:.2f} deg over {result.duration_s:.0f} s; "
                 f"saved {prepared.path}"
@@ -136,7 +136,7 @@ class SessionScreen(Screen[None]):
         if self.is_mounted:
             self.file_closed.wait(timeout_s)
 
-    def _attach(self, runner: SessionRunner) -> None:
+    def _attach_runner(self, runner: SessionRunner) -> None:
         self.runner = runner
         if self.cancelled.is_set():
             runner.stop()

@@ -158,7 +158,6 @@ class Behaviour:
         self._burst_length = 1.0
         self._burst_peak = 0.0
         self._task_start = time_s
-        self.hold_q = q
         self._white: list[float] = []
         self._uniform: list[float] = []
         self._cursor_white = 0
@@ -172,17 +171,16 @@ class Behaviour:
         error = self._reference.q(0.0) - q
         self._error_seen = _History(error)
 
-    def instruct(self, task: CalibrationTask, time_s: float, q: float) -> None:
-        """Switch task now; an MVC holds the shank where it is."""
+    def instruct(self, task: CalibrationTask, time_s: float) -> None:
+        """Switch task now (an MVC ramps up from now; tracking starts with a clear integrator)."""
         if task != self.task:
             self.task = task
             self._task_start = time_s
             self._integral = 0.0
-            self.hold_q = q
 
     @property
     def restrained(self) -> bool:
-        """True while the shank is held still (maximal voluntary contraction tasks)."""
+        """True while the task asks for the shank to be held still (maximal voluntary contractions)."""
         return self.task in ("mvc-extension", "mvc-flexion")
 
     # ------------------------------------------------------------------ random numbers (pre-drawn)

@@ -24,7 +24,12 @@ from .parameters import ParticipantParameters
 
 
 class Muscle:
-    """One muscle group acting on the knee; ``sign`` is +1 for the extensor, -1 for the flexor."""
+    """One muscle group acting on the knee; ``sign`` is +1 for the extensor, -1 for the flexor.
+
+    The neural and contractile states (activation, delay line, force) advance at the
+    muscle rate with :meth:`update`; the torque, which depends on the knee's angle and
+    velocity, is evaluated at every mechanical substep with :meth:`torque`.
+    """
 
     __slots__ = (
         "sign", "excitation", "activation", "force", "torque_nm", "_buffer", "_index", "_alpha_act", "_alpha_deact",
@@ -51,6 +56,7 @@ class Muscle:
         self._strength = strength_nm
         self._q_opt = knee_deg_to_q(optimum_deg)
         self._inv_width = 1.0 / (width_deg * DEG)
+        # exact discretisation of the first-order stages for an input held over dt
         self._alpha_act = 1.0 - math.exp(-dt / activation_time_s)
         self._alpha_deact = 1.0 - math.exp(-dt / deactivation_time_s)
         self._alpha_force = 1.0 - math.exp(-dt / force_time_s)
@@ -87,8 +93,8 @@ class Muscle:
         v = -v
         return 1.0 + (self._ecc - 1.0) * v / (v + self._ecc_scale)
 
-    def advance(self, excitation: float, q: float, w: float) -> float:
-        """One substep; returns this muscle's torque magnitude (N m, >= 0; the plant applies ``sign``)."""
+    def update(self, excitation: float) -> None:
+        """Advance activation, delay line and force by one muscle step with this excitation."""
         a = self.activation
         a += (excitation - a) * (self._alpha_act if excitation > a else self._alpha_deact)
         self.activation = a
@@ -99,23 +105,28 @@ class Muscle:
         buffer[i] = a
         i += 1
         self._index = 0 if i == len(buffer) else i
-        f = self.force + (delayed - self.force) * self._alpha_force
-        self.force = f
+        self.force += (delayed - self.force) * self._alpha_force
+
+    def torque(self, q: float, w: float) -> float:
+        """This muscle's torque magnitude (N m, >= 0; the plant applies ``sign``) at angle q and velocity w."""
         x = (q - self._q_opt) * self._inv_width
-        # force_velocity(w), inlined: this runs at the internal rate
+        # force_velocity(w), inlined: this runs at the mechanical rate
         v = w * self.sign
         if v >= 0.0:
             r = v * self._inv_vmax
             fv = 0.0 if r >= 1.0 else (1.0 - r) / (1.0 + r / self._curv)
         else:
             fv = 1.0 - (self._ecc - 1.0) * v / (self._ecc_scale - v)
-        torque = f * self._strength * math.exp(-x * x) * fv
+        torque = self.force * self._strength * math.exp(-x * x) * fv
         self.torque_nm = torque
         return torque
 
 
 def knee_muscles(p: ParticipantParameters, dt: float) -> tuple[Muscle, Muscle]:
-    """The extensor (rectus femoris / quadriceps) and flexor (biceps femoris / hamstrings) of participant p."""
+    """The extensor (rectus femoris / quadriceps) and flexor (biceps femoris / hamstrings) of participant p.
+
+    ``dt`` is the muscle step (the plant uses 10 ms: two steps per control tick).
+    """
     common: dict[str, float] = dict(
         width_deg=p.strength_width_deg,
         activation_time_s=p.activation_time_s,

@@ -168,7 +168,7 @@ class ParticipantParameters:
         "Orifice conductance of the vent path (flow ~ conductance * sqrt(|p|)); venting is much faster than filling.", DESIGN,
     )
     leak_conductance: float = _p(
-        0.001, "atm L/(s kPa)", 0.0, 0.2, "actuator", "Leak back through the stopped pump and valve when sealed.", DESIGN
+        0.0003, "atm L/(s kPa)", 0.0, 0.2, "actuator", "Leak back through the stopped pump and valve when sealed.", DESIGN
     )
     pump_bypass_conductance: float = _p(
         0.02, "atm L/(s kPa)", 0.0, 0.5, "actuator",
@@ -355,7 +355,10 @@ class ParticipantParameters:
 
     def __post_init__(self) -> None:
         for spec in SPECS.values():
-            check_value(spec.name, getattr(self, spec.name))
+            try:
+                check_value(spec.name, getattr(self, spec.name))
+            except ValueError as exc:
+                raise ValueError(f"{spec.name} {exc}") from None
         if self.emg_band_low_hz >= self.emg_band_high_hz:
             raise ValueError("emg_band_low_hz must be below emg_band_high_hz")
         if self.flexion_limit_deg >= self.extension_limit_deg:

@@ -46,6 +46,10 @@ from .parameters import ParticipantParameters
 
 _TASKS: tuple[CalibrationTask, ...] = ("session", "relax", "mvc-extension", "mvc-flexion")
 HARD_LIMIT_FAULT = "hard-limit"
+MUSCLE_STEPS_PER_TICK = 2
+"""Activation, delay and force advance every 10 ms; the torque is evaluated every substep."""
+_RELEASE_TORQUE_NM = 3.0
+"""After an MVC the hold is released once both muscles produce less than this."""
 
 
 class SimulatedLeg(Plant):
@@ -65,8 +69,8 @@ class SimulatedLeg(Plant):
         substeps: int = 10,
         enforce_hard_limits: bool = True,
     ) -> None:
-        if substeps < 1:
-            raise PluginError("simulated-leg: substeps must be at least 1")
+        if substeps < MUSCLE_STEPS_PER_TICK or substeps % MUSCLE_STEPS_PER_TICK:
+            raise PluginError(f"simulated-leg: substeps must be a positive multiple of {MUSCLE_STEPS_PER_TICK}")
         self.parameters = parameters
         self.participant = participant
         self.source = source
@@ -75,6 +79,7 @@ class SimulatedLeg(Plant):
         self.enforce_hard_limits = enforce_hard_limits
         self._dt = CONTROL_PERIOD_S
         self._sub_dt = CONTROL_PERIOD_S / self.substeps
+        self._muscle_every = self.substeps // MUSCLE_STEPS_PER_TICK
         self.leg_constants = LegConstants.from_parameters(parameters)
         self._pending_task: CalibrationTask | None = None
         self._started = False
@@ -88,7 +93,7 @@ class SimulatedLeg(Plant):
         behaviour_rng, emg_rng, imu_rng = (np.random.Generator(np.random.PCG64(s)) for s in streams)
         self.leg = Leg(self.leg_constants)
         self.actuator = Actuator(p, self._sub_dt)
-        self.extensor, self.flexor = knee_muscles(p, self._sub_dt)
+        self.extensor, self.flexor = knee_muscles(p, self._dt / MUSCLE_STEPS_PER_TICK)
         self.behaviour = Behaviour(p, self.leg_constants, self.extensor, self.flexor, behaviour_rng, self._dt)
         self.emg = EmgSynthesizer(p, emg_rng)
         self.imu = Imu(p, imu_rng)
@@ -96,6 +101,8 @@ class SimulatedLeg(Plant):
         self._tick = 0
         self._u_ext = self._u_flex = p.resting_tone
         self._restraint_nm = 0.0
+        self._holding = False
+        self._hold_q = 0.0
 
     def resting_angle_q(self) -> float:
         """The relaxed, vented equilibrium (leg coordinate q): gravity, passive knee, actuator and tone balance."""
@@ -131,7 +138,7 @@ class SimulatedLeg(Plant):
         self.flexor.reset(tone)
         self.behaviour.begin(context.mode, context.reference, q0)
         if self._pending_task is not None:
-            self.behaviour.instruct(self._pending_task, 0.0, q0)
+            self.behaviour.instruct(self._pending_task, 0.0)
             self._pending_task = None
         self.emg.reset(tone, tone)
         self._started = True
@@ -146,7 +153,7 @@ class SimulatedLeg(Plant):
         if not self._started:
             self._pending_task = task
             return
-        self.behaviour.instruct(task, self._time, self.leg.q)
+        self.behaviour.instruct(task, self._time)
 
     def step(self, duty: float, *, vent: bool = False) -> SensorFrame:
         """Hold ``duty`` (or vent) for one 20 ms tick and return what the sensors saw."""
@@ -172,31 +179,40 @@ class SimulatedLeg(Plant):
 
         behaviour = self.behaviour
         u_ext, u_flex = behaviour.excitations(self._time, leg.q, leg.w)
-        restrained = behaviour.restrained
-        hold_q = behaviour.hold_q
+        # during an MVC the shank is held still; the hold is let go only once the muscles have relaxed
+        if behaviour.restrained:
+            if not self._holding:
+                self._holding = True
+                self._hold_q = leg.q
+        elif self._holding and max(extensor.torque_nm, flexor.torque_nm) < _RELEASE_TORQUE_NM:
+            self._holding = False
+        restrained = self._holding
+        hold_q = self._hold_q
         k_hold = self.parameters.restraint_stiffness_nm_per_rad
         b_hold = self.parameters.restraint_damping_nms_per_rad
         prev_ext, prev_flex = self._u_ext, self._u_flex
         d_ext, d_flex = u_ext - prev_ext, u_flex - prev_flex
         n = self.substeps
-        inv_n = 1.0 / n
         half = n // 2
+        muscle_every = self._muscle_every
         dt = self._sub_dt
         w_start = leg.w
         first_deg = 0.0
         restraint = 0.0
-        for k in range(1, n + 1):
+        for k in range(n):
+            if k % muscle_every == 0:
+                # the excitation ramps from last tick's to this tick's; sample it mid-way through the muscle step
+                frac = (k + 0.5 * muscle_every) / n
+                extensor.update(prev_ext + d_ext * frac)
+                flexor.update(prev_flex + d_flex * frac)
             q = leg.q
             w = leg.w
-            frac = k * inv_n
-            torque = actuator.advance(q)
-            torque += extensor.advance(prev_ext + d_ext * frac, q, w)
-            torque -= flexor.advance(prev_flex + d_flex * frac, q, w)
+            torque = actuator.advance(q) + extensor.torque(q, w) - flexor.torque(q, w)
             if restrained:
                 restraint = -k_hold * (q - hold_q) - b_hold * w
                 torque += restraint
             leg.advance(torque, dt)
-            if k == half:
+            if k + 1 == half:
                 first_deg = q_to_knee_deg(leg.q)
         self._u_ext, self._u_flex = u_ext, u_flex
         self._restraint_nm = restraint

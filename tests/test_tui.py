@@ -1,0 +1,66 @@
+"""The TUI, driven by Textual's pilot as a user would; snapshots of its screens."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from kneeclinic.store import SessionFile
+from kneeclinic.tui.app import KneeClinicApp, SessionScreen, StartScreen
+
+
+async def wait_for(predicate, timeout_s: float = 30.0) -> None:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while not predicate():
+        if loop.time() > end:
+            raise AssertionError("timed out waiting")
+        await asyncio.sleep(0.05)
+
+
+async def test_start_screen_explains_where_to_begin(data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.pause()
+        assert isinstance(app.screen, StartScreen)
+        text = str(app.screen.query_one("#welcome").render())
+        assert "Where to begin" in text and "E-stop" in text
+
+
+async def test_demo_session_runs_records_and_estop_vents(data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0, demo_duration_s=30.0)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("d")
+        screen = app.screen
+        assert isinstance(screen, SessionScreen)
+        await wait_for(lambda: screen.live.snapshot().ticks > 60)
+        await pilot.press("space")
+        await wait_for(lambda: screen.file_closed.is_set())
+        snap = screen.live.snapshot()
+        assert [e.kind for e in snap.events] == ["estop"]
+        assert snap.status == "faulted"
+        await pilot.pause()
+        assert "faulted" in str(screen.query_one("#status").render())
+    (path,) = (data_dir / "participants" / "P1" / "sessions").glob("*.h5")
+    with SessionFile.open(path) as session:
+        assert session.completed and [e.kind for e in session.events] == ["estop"]
+        assert session.control["duty_applied"][-1] == 0.0
+
+
+async def test_quit_during_a_session_closes_the_file(data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=1.0, demo_duration_s=60.0)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("d")
+        screen = app.screen
+        await wait_for(lambda: screen.live.snapshot().ticks > 10)
+        await pilot.press("ctrl+q")
+    (path,) = (data_dir / "participants" / "P1" / "sessions").glob("*.h5")
+    with SessionFile.open(path) as session:
+        assert session.completed and session.summary["status"] == "stopped"
+
+
+def test_snapshot_start_screen(snap_compare, data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry)
+    assert snap_compare(app, terminal_size=(100, 30))
