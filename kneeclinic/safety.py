@@ -40,7 +40,7 @@ class RearmRefused(RuntimeError):
 class SafetyLimits:
     """The clinician's and the device's limits, with the paper rig's defaults."""
 
-    safe_range_deg: tuple[float, float] = (85.0, 140.0)
+    safe_range_deg: tuple[float, float] = (84.0, 140.0)
     margin_deg: float = 3.0
     """The angle may leave the safe range by this much before the supervisor trips."""
     stale_after_s: float = 0.100

@@ -105,7 +105,9 @@ def prepare_session(config: SessionConfig, registry: PluginRegistry) -> Prepared
     layout = DataLayout(config.data_dir)
     reference = load_protocol(config.protocol, registry, search_dirs=[config.data_dir / "protocols"])
 
-    plant_options = {"participant": config.participant, **config.plant_options}
+    if "participant" in config.options or "participant" in config.plant_options:
+        raise SessionSetupError("option 'participant': give the participant with --participant, not as a plugin option")
+    plant_options = {**config.plant_options, "participant": config.participant}
     plant, plant_used = registry.make_plant(config.plant, plant_options, shared=config.options)
     limits = config.safety
     try:

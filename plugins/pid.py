@@ -21,10 +21,10 @@ from kneeclinic import hookimpl
 from kneeclinic.api import Controller, ControllerContext, Observation, OptionError, Options
 
 DEFAULT_GAINS: dict[str, float] = {
-    "kp": 0.06,  # duty per degree
-    "ki": 0.05,  # duty per degree-second
-    "kd": 0.004,  # duty per degree/second
-    "derivative_filter_s": 0.05,
+    "kp": 0.08,  # duty per degree
+    "ki": 0.4,  # duty per degree-second
+    "kd": 0.01,  # duty per degree/second, on the measurement
+    "derivative_filter_s": 0.03,
     "tracking_s": 0.5,
 }
 

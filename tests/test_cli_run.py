@@ -75,6 +75,10 @@ def test_run_out_dir_and_inspect(data_dir: Path, tmp_path: Path, capsys) -> None
         (["--option", "kq=1"], "kq"),
         (["--option", "controller.kp=fast"], "'kp' must be a number"),
         (["--safe-range", "95-110"], "outside the participant's safe range"),
+        (["--safe-range", "80-140"], "strictly inside the device's hard limits"),
+        (["--option", "participant=P2"], "--participant"),
+        (["--participant", "Q7"], "Q7"),
+        (["--mode", "active", "--duration", "-3"], "duration"),
     ],
 )
 def test_bad_input_exits_non_zero_names_the_problem_and_writes_nothing(
@@ -124,3 +128,23 @@ def test_sigkill_mid_session_leaves_a_readable_file(data_dir: Path) -> None:
         assert 50 * 1.5 <= ticks <= 50 * 3.5, ticks
         control = session.control
         assert len(control["time_s"]) == ticks and len(session.emg_raw) == ticks * 40
+
+
+def test_random_participant_and_parameter_file(data_dir: Path, tmp_path: Path, capsys) -> None:
+    code, out, _ = run_cli(["run", "--participant", "random:7", "--duration", "1", "--json",
+                            "--data-dir", str(data_dir)], capsys)
+    assert code == 0 and json.loads(out)["participant"] == "random-7"
+    params = tmp_path / "tall-person.toml"
+    params.write_text('base = "P2"\n[parameters]\nheight_m = 1.92\n')
+    code, out, err = run_cli(["run", "--participant", str(params), "--duration", "1", "--json",
+                              "--data-dir", str(data_dir)], capsys)
+    assert code == 0, err
+    assert json.loads(out)["participant"] == "tall-person"
+
+
+def test_malformed_parameter_file_names_file_and_key(data_dir: Path, tmp_path: Path, capsys) -> None:
+    params = tmp_path / "typo.toml"
+    params.write_text('base = "P2"\n[parameters]\nheigth_m = 1.92\n')
+    code, _, err = run_cli(["run", "--participant", str(params), "--data-dir", str(data_dir)], capsys)
+    assert code == 2 and str(params) in err and "heigth_m" in err
+    assert files_under(data_dir) == []

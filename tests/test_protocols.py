@@ -130,7 +130,9 @@ def test_sine_with_cycles_has_a_duration_and_holds(registry: PluginRegistry) -> 
     reference = _make(registry, "sine", {"frequency_hz": 0.5, "min_deg": 95.0, "max_deg": 115.0, "cycles": 3})
     assert reference.duration_s == pytest.approx(6.0)
     np.testing.assert_allclose(reference.angle_deg([6.0, 7.0, 1e6]), 95.0)
-    assert reference.range_deg() == pytest.approx((95.0, 115.0))
+    # the sampled default of the contract agrees with the kind's exact bounds
+    assert reference.bounds_deg() == pytest.approx((95.0, 115.0))
+    assert Reference.bounds_deg(reference) == pytest.approx((95.0, 115.0))
 
 
 def test_angle_is_vectorised_and_order_independent(registry: PluginRegistry) -> None:

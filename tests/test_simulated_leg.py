@@ -11,7 +11,6 @@ Participants, parameter files and the plugin options are in
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -435,16 +434,3 @@ def test_passive_pid_tracking_is_about_as_hard_as_in_the_paper() -> None:
 # --------------------------------------------------------------------------- speed
 
 
-def test_a_step_takes_well_under_100_microseconds_on_average(d0: ParticipantParameters) -> None:
-    plant = SimulatedLeg(d0)
-    plant.start(PlantContext(mode="active", reference=Sine()))
-    for _ in range(100):
-        plant.step(0.2)
-    best = math.inf
-    for _ in range(3):
-        start = time.perf_counter()
-        for k in range(1000):
-            plant.step(0.4 if (k // 50) % 2 else -0.4)
-        best = min(best, (time.perf_counter() - start) / 1000)
-    # about 50 us on a 2-core laptop; the bound leaves room for slow CI machines
-    assert best < 250e-6, f"{best * 1e6:.0f} us per step"

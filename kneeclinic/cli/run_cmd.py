@@ -48,7 +48,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=_parse_range,
         default=SafetyLimits().safe_range_deg,
         metavar="LO-HI",
-        help="the participant's safe range of motion in degrees (default 85-140)",
+        help="the participant's safe range of motion in degrees (default %(default)s)",
     )
     parser.add_argument(
         "--option",

@@ -48,35 +48,34 @@ _NOISE_BLOCK = 1024
 class ReferenceSampler:
     """The reference on the tick grid, evaluated in vectorised blocks and interpolated linearly.
 
-    A Reference may be slow to call; sampling it once per block of ticks (past and
-    future) keeps the per-tick cost to a few float operations.
+    A Reference may be slow to call; sampling it once per block of ticks keeps the
+    per-tick cost to a few float operations. Times before the session start (a
+    delayed look back) read the starting value.
     """
 
-    def __init__(self, reference: Reference, dt: float, block: int = 500, first_tick: int = -100) -> None:
+    def __init__(self, reference: Reference, dt: float, block: int = 500) -> None:
         self._reference = reference
         self._dt = dt
         self._block = block
-        self._first = first_tick
         self._values: list[float] = []
-        self._extend_to(first_tick + block)
+        self._extend_to(block)
 
     def _extend_to(self, tick: int) -> None:
-        while self._first + len(self._values) <= tick:
-            start = self._first + len(self._values)
+        while len(self._values) <= tick:
+            start = len(self._values)
             times = np.arange(start, start + self._block, dtype=np.float64) * self._dt
             values = np.asarray(self._reference.angle_deg(times), dtype=np.float64)
             self._values.extend(((values - 90.0) * DEG).tolist())
 
     def q(self, time_s: float) -> float:
-        """Reference in the leg coordinate q (rad) at ``time_s`` (>= -2 s)."""
+        """Reference in the leg coordinate q (rad) at ``time_s``; before the start it is the starting value."""
+        if time_s <= 0.0:
+            return self._values[0]
         x = time_s / self._dt
-        i = math.floor(x)
-        frac = x - i
-        index = i - self._first
-        if index < 0:
-            index, frac = 0, 0.0
+        index = int(x)
+        frac = x - index
         if index + 1 >= len(self._values):
-            self._extend_to(i + 1 + self._block)
+            self._extend_to(index + 1 + self._block)
         values = self._values
         return values[index] + (values[index + 1] - values[index]) * frac
 
@@ -148,7 +147,6 @@ class Behaviour:
     # ------------------------------------------------------------------ lifecycle
     def reset(self, q: float, time_s: float) -> None:
         """Forget everything perceived; the leg is at q at ``time_s``."""
-        self._q_seen = _History(q)
         self._error_seen = _History(0.0)
         self._w_seen = _History(0.0)
         self._integral = 0.0
@@ -204,7 +202,6 @@ class Behaviour:
     def excitations(self, time_s: float, q: float, w: float) -> tuple[float, float]:
         """Excitations (extensor, flexor) in [0, 1] for the tick starting at ``time_s`` with the leg at (q, w)."""
         p = self.p
-        self._q_seen.push(q)
         self._w_seen.push(w)
         reference = self._reference
         if reference is not None:
