@@ -16,9 +16,10 @@ Conventions (SPEC section 3):
 from __future__ import annotations
 
 import abc
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,6 +34,8 @@ EMG_CHANNELS: tuple[str, str] = ("rectus_femoris", "biceps_femoris")
 
 DEVICE_RANGE_DEG: tuple[float, float] = (80.0, 160.0)
 """The exoskeleton's working range; a participant's safe range lies inside it."""
+
+T = TypeVar("T")
 
 Mode = Literal["passive", "active"]
 MODES: tuple[Mode, ...] = ("passive", "active")
@@ -65,8 +68,7 @@ class Options:
     """Typed access to a plugin's options, with errors that name the key.
 
     Options arrive as strings from the command line (``--option kp=0.05``) or as
-    TOML values from a study file; the getters accept both. Call
-    The plugin manager refuses any key the plugin never asked for, so that a
+    TOML values from a study file; the getters accept both. The plugin manager refuses any key the plugin never asked for, so that a
     misspelt key fails loudly instead of being silently ignored.
     """
 
@@ -90,63 +92,55 @@ class Options:
         """Keys asked for so far; ``real=True``: only those that were present (not defaulted)."""
         return set(self._read) if real else set(self._used)
 
-    def _raw(self, key: str) -> Any:
+    def _get(self, key: str, default: T | None, convert: Callable[[Any], T], expected: str) -> T:
+        """The converted value of ``key``, or ``default``; an error names the key and what it expected."""
         self._used.add(key)
+        if key not in self._values:
+            if default is None:
+                raise OptionError(f"{self._owner}: option '{key}' is required")
+            return default
         self._read.add(key)
-        return self._values[key]
+        raw = self._values[key]
+        try:
+            return convert(raw)
+        except (TypeError, ValueError):
+            raise OptionError(f"{self._owner}: option '{key}' must be {expected}, got {raw!r}") from None
 
     def str(self, key: str, default: str | None = None) -> str:
-        if key not in self._values:
-            if default is None:
-                raise OptionError(f"{self._owner}: option '{key}' is required")
-            self._used.add(key)
-            return default
-        return str(self._raw(key))
+        return self._get(key, default, str, "text")
 
     def float(self, key: str, default: float | None = None) -> float:
-        if key not in self._values:
-            if default is None:
-                raise OptionError(f"{self._owner}: option '{key}' is required")
-            self._used.add(key)
-            return default
-        raw = self._raw(key)
-        try:
-            value = float(raw)
-        except (TypeError, ValueError):
-            raise OptionError(f"{self._owner}: option '{key}' must be a number, got {raw!r}") from None
-        if not np.isfinite(value):
-            raise OptionError(f"{self._owner}: option '{key}' must be finite, got {raw!r}")
-        return value
+        return self._get(key, default, _finite_float, "a finite number")
 
     def int(self, key: str, default: int | None = None) -> int:
-        if key not in self._values:
-            if default is None:
-                raise OptionError(f"{self._owner}: option '{key}' is required")
-            self._used.add(key)
-            return default
-        raw = self._raw(key)
-        try:
-            if isinstance(raw, float) and not raw.is_integer():
-                raise ValueError
-            return int(raw)
-        except (TypeError, ValueError):
-            raise OptionError(f"{self._owner}: option '{key}' must be an integer, got {raw!r}") from None
+        return self._get(key, default, _integer, "an integer")
 
     def bool(self, key: str, default: bool | None = None) -> bool:
-        if key not in self._values:
-            if default is None:
-                raise OptionError(f"{self._owner}: option '{key}' is required")
-            self._used.add(key)
-            return default
-        raw = self._raw(key)
-        if isinstance(raw, bool):
-            return raw
-        text = str(raw).strip().lower()
-        if text in ("1", "true", "yes", "on"):
-            return True
-        if text in ("0", "false", "no", "off"):
-            return False
-        raise OptionError(f"{self._owner}: option '{key}' must be true or false, got {raw!r}")
+        return self._get(key, default, _boolean, "true or false")
+
+
+def _finite_float(raw: Any) -> float:
+    value = float(raw)
+    if not math.isfinite(value):
+        raise ValueError("not finite")
+    return value
+
+
+def _integer(raw: Any) -> int:
+    if isinstance(raw, bool) or (isinstance(raw, float) and not raw.is_integer()):
+        raise ValueError("not an integer")
+    return int(raw)
+
+
+def _boolean(raw: Any) -> bool:
+    if isinstance(raw, bool):
+        return raw
+    text = str(raw).strip().lower()
+    if text in ("1", "true", "yes", "on"):
+        return True
+    if text in ("0", "false", "no", "off"):
+        return False
+    raise ValueError("not a boolean")
 
 
 # ------------------------------------------------------------------------ protocols

@@ -244,6 +244,7 @@ class SessionRunner:
             if state is SafetyState.ARMED:
                 sq_error += (last_angle - reference[0]) ** 2
                 armed_ticks += 1
+                tripped_at_tick = None  # re-armed: a later trip starts its own countdown
             elif tripped_at_tick is None:
                 tripped_at_tick = k
             tick_ms[k] = (time.perf_counter() - t_tick) * 1000.0

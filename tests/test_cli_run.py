@@ -73,7 +73,7 @@ def test_run_out_dir_and_inspect(data_dir: Path, tmp_path: Path, capsys) -> None
         (["--participant-id", "../etc"], "'../etc'"),
         (["--participant-id", "x" * 33], "x" * 33),
         (["--option", "kq=1"], "kq"),
-        (["--option", "controller.kp=fast"], "'kp' must be a number"),
+        (["--option", "controller.kp=fast"], "'kp' must be a finite number"),
         (["--safe-range", "95-110"], "outside the participant's safe range"),
         (["--safe-range", "80-140"], "strictly inside the device's hard limits"),
         (["--option", "participant=P2"], "--participant"),

@@ -95,7 +95,7 @@ def test_unknown_option_is_refused_listing_known_ones(registry) -> None:
 
 
 def test_malformed_option_value_names_the_key(registry) -> None:
-    with pytest.raises(OptionError, match="'kp' must be a number"):
+    with pytest.raises(OptionError, match="'kp' must be a finite number"):
         registry.make_controller("pid", {"kp": "fast"}, ControllerContext())
 
 
@@ -133,3 +133,66 @@ def test_guide_example_loads_from_a_plugins_folder(tmp_path: Path) -> None:
     write(tmp_path / "p", "feedforward_p.py", guide_example())
     reg = load_plugins([tmp_path / "p"], entry_points=False)
     assert reg.errors == [] and reg.names("controller") == ["feedforward-p"]
+
+
+def test_guide_example_runs_through_the_real_runner(tmp_path: Path, capsys) -> None:
+    from kneeclinic.cli.main import main
+    from kneeclinic.store import SessionFile
+
+    write(tmp_path / "p", "feedforward_p.py", guide_example())
+    code = main(["run", "--participant", "P4", "--controller", "feedforward-p", "--option", "kp=0.1",
+                 "--duration", "10", "--json", "--plugins-dir", str(tmp_path / "p"), "--data-dir", str(tmp_path / "d")])
+    record = json.loads(capsys.readouterr().out)
+    assert code == 0 and record["controller"] == "feedforward-p" and record["safety_events"] == 0
+    assert record["rmse_deg"] < 15
+    with SessionFile.open(record["file"]) as session:
+        assert session.metadata["controller"]["settings"] == {"kp": 0.1, "kv": 0.01}
+        plugins = session.metadata["plugins"]
+        assert any("feedforward_p.py" in source for source in plugins.values())
+
+
+def test_a_controller_that_raises_stops_the_session_safely_with_a_message(tmp_path: Path, capsys) -> None:
+    from kneeclinic.cli.main import main
+    from kneeclinic.store import SessionFile
+
+    write(tmp_path / "p", "flaky.py", GOOD.replace("return 0.0", "raise KeyError('gain table')").replace('"zero"', '"flaky"'))
+    code = main(["run", "--participant", "P4", "--controller", "flaky", "--duration", "10", "--json",
+                 "--plugins-dir", str(tmp_path / "p"), "--data-dir", str(tmp_path / "d")])
+    out = capsys.readouterr()
+    record = json.loads(out.out)
+    assert code == 1 and record["status"] == "faulted"
+    assert record["events"][0]["kind"] == "controller-error" and "gain table" in record["events"][0]["message"]
+    assert "flaky.py" in record["events"][0]["message"]
+    with SessionFile.open(record["file"]) as session:
+        assert session.completed and session.events[0].kind == "controller-error"
+        assert (session.control["duty_applied"] == 0.0).all()
+
+
+@pytest.mark.parametrize(
+    ("getter", "raw", "expected"),
+    [("float", "0.5", 0.5), ("float", 2, 2.0), ("int", "7", 7), ("int", 3.0, 3), ("bool", "yes", True),
+     ("bool", "off", False), ("bool", True, True), ("str", 5, "5")],
+)
+def test_options_convert_strings_and_toml_values(getter: str, raw, expected) -> None:
+    from kneeclinic.api import Options
+
+    assert getattr(Options({"k": raw}), getter)("k") == expected
+
+
+@pytest.mark.parametrize(
+    ("getter", "raw"), [("float", "nan"), ("float", "inf"), ("float", "x"), ("int", 1.5), ("int", True), ("bool", "maybe")]
+)
+def test_options_refuse_bad_values_naming_the_key(getter: str, raw) -> None:
+    from kneeclinic.api import Options
+
+    with pytest.raises(OptionError, match=r"controller 'c': option 'k' must be"):
+        getattr(Options({"k": raw}, owner="controller 'c'"), getter)("k")
+
+
+def test_options_required_and_defaults() -> None:
+    from kneeclinic.api import Options
+
+    opts = Options({})
+    assert opts.float("kp", 0.1) == 0.1 and opts.used_keys() == {"kp"} and opts.used_keys(real=True) == set()
+    with pytest.raises(OptionError, match="option 'port' is required"):
+        opts.str("port")

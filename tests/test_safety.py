@@ -36,12 +36,23 @@ def frame(t: float, angle: float, *, imu_age_s: float = 0.0, connected: bool = T
     )
 
 
-def tick(sup: SafetySupervisor, k: int, angle: float, duty: float | None, *, reference: float = 100.0, **kw):
+def tick(
+    sup: SafetySupervisor,
+    k: int,
+    angle: float,
+    duty: float | None,
+    *,
+    reference: float = 100.0,
+    controller_error: str | None = None,
+    controller_ms: float = 0.1,
+    **frame_faults,
+):
+    """One control tick through the supervisor: sensors first, then the command."""
     t = k * DT
-    sup.check_sensors(t, frame(t, angle, **{key: v for key, v in kw.items() if key != "controller_error" and key != "controller_ms"}), angle)
+    sup.check_sensors(t, frame(t, angle, **frame_faults), angle)
     return sup.command(
         t, duty, angle_deg=angle, reference_deg=reference,
-        controller_error=kw.get("controller_error"), controller_ms=kw.get("controller_ms", 0.1),
+        controller_error=controller_error, controller_ms=controller_ms,
     )
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from kneeclinic.safety import SafetyState
 from kneeclinic.store import SessionFile
 from kneeclinic.tui.app import KneeClinicApp, SessionScreen, StartScreen
 
@@ -29,24 +30,33 @@ async def test_start_screen_explains_where_to_begin(data_dir: Path, registry) ->
         assert "Where to begin" in text and "E-stop" in text
 
 
-async def test_demo_session_runs_records_and_estop_vents(data_dir: Path, registry) -> None:
-    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0, demo_duration_s=30.0)
+async def test_demo_session_estop_rearm_and_stop(data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0, demo_duration_s=60.0)
     async with app.run_test(size=(100, 30)) as pilot:
         await pilot.press("d")
         screen = app.screen
         assert isinstance(screen, SessionScreen)
         await wait_for(lambda: screen.live.snapshot().ticks > 60)
         await pilot.press("space")
-        await wait_for(lambda: screen.file_closed.is_set())
-        snap = screen.live.snapshot()
-        assert [e.kind for e in snap.events] == ["estop"]
-        assert snap.status == "faulted"
+        await wait_for(lambda: screen.live.snapshot().state is SafetyState.SAFE)
+        safe_at = screen.live.snapshot().ticks
+        await wait_for(lambda: screen.live.snapshot().ticks > safe_at + 100)
+        assert screen.live.snapshot().state is SafetyState.SAFE  # no automatic resume
         await pilot.pause()
-        assert "faulted" in str(screen.query_one("#status").render())
+        assert "SAFE STATE" in str(screen.query_one("#status").render())
+        await pilot.press("r")
+        await wait_for(lambda: screen.live.snapshot().state is SafetyState.ARMED)
+        await pilot.press("s")
+        await wait_for(lambda: screen.file_closed.is_set())
+        assert [e.kind for e in screen.live.snapshot().events] == ["estop", "rearmed"]
     (path,) = (data_dir / "participants" / "P1" / "sessions").glob("*.h5")
     with SessionFile.open(path) as session:
-        assert session.completed and [e.kind for e in session.events] == ["estop"]
-        assert session.control["duty_applied"][-1] == 0.0
+        assert session.completed and session.summary["status"] == "stopped"
+        assert [e.kind for e in session.events] == ["estop", "rearmed"]
+        state = session.control["safety_state"]
+        duty = session.control["duty_applied"]
+        assert state.max() == 1 and state[-1] == 0
+        assert (duty[state == 1] == 0.0).all()
 
 
 async def test_quit_during_a_session_closes_the_file(data_dir: Path, registry) -> None:

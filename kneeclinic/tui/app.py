@@ -215,6 +215,7 @@ class KneeClinicApp(App[int]):
             realtime=True,
             speed=self.demo_speed,
             data_dir=self.data_dir,
+            stop_after_fault_s=None,  # stay in the safe state until the clinician re-arms or stops
         )
 
     def on_mount(self) -> None:
