@@ -1,0 +1,1 @@
+"""Model-based control on a lifted linear (Koopman) model: condensing, QP solvers, MPC and LQR."""
