@@ -300,6 +300,10 @@ class Controller(abc.ABC):
     def reset(self) -> None:
         """Forget all internal state (integrators, warm starts); called at start and on re-arm."""
 
+    def drain_events(self) -> list[tuple[str, str]]:
+        """Events to record, as (kind, message), since the last call: for example a solver fallback."""
+        return []
+
     def describe(self) -> dict[str, Any]:
         """Settings worth recording in a session file."""
         return {}

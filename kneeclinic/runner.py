@@ -185,7 +185,7 @@ class SessionRunner:
         except Exception as exc:
             error = f"the plant failed to start: {_describe(exc)}"
             sup.trip(0.0, "plant-error", error)
-            self._record_events(sup.drain_events(0))
+            self._record_events(sup.events_since(0))
             self._close_plant()
             return self._finish("faulted", 0, controller_ms, tick_ms, slip_ms, 0.0, 0, error, wall_start)
 
@@ -226,6 +226,8 @@ class SessionRunner:
                 try:
                     duty = float(self.controller.compute(observation))
                     duty_command = duty
+                    for kind, message in self.controller.drain_events():
+                        sup.note(t, str(kind), str(message))
                 except Exception as exc:
                     duty = None
                     controller_error = _describe(exc)
@@ -251,7 +253,7 @@ class SessionRunner:
 
             self._record_tick(t, last_angle, reference[0], duty_command, command.duty, features, state, c_ms, tick_ms[k],
                               slip_ms[k], frame)
-            new_events = sup.drain_events(events_seen)
+            new_events = sup.events_since(events_seen)
             if new_events:
                 events_seen += len(new_events)
                 self._record_events(new_events)
@@ -281,7 +283,7 @@ class SessionRunner:
             if tripped_at_tick is not None and self.stop_after_fault_s is not None:
                 status = "faulted"
 
-        self._record_events(sup.drain_events(events_seen))
+        self._record_events(sup.events_since(events_seen))
         self._close_plant()
         rmse = math.sqrt(sq_error / armed_ticks) if armed_ticks else float("nan")
         return self._finish(status, ticks_done, controller_ms, tick_ms, slip_ms, rmse, armed_ticks, error, wall_start)

@@ -177,6 +177,10 @@ class SafetySupervisor:
         self._last_duty = 0.0
         self.events.append(SafetyEvent(time_s, kind, message))
 
+    def note(self, time_s: float, kind: str, message: str) -> None:
+        """Record an event that needs no safe state (a controller's solver fallback, say)."""
+        self.events.append(SafetyEvent(time_s, kind, message))
+
     def check_sensors(self, time_s: float, frame: SensorFrame, angle_deg: float) -> None:
         """Judge one tick's sensor frame (``angle_deg`` is the calibrated latest angle)."""
         fault = self._sensor_fault(frame, angle_deg)
@@ -283,6 +287,6 @@ class SafetySupervisor:
                 f"moved the knee less than {self.limits.implausible_motion_deg:.1f} deg (tube disconnected?)",
             )
 
-    def drain_events(self, start: int) -> list[SafetyEvent]:
+    def events_since(self, start: int) -> list[SafetyEvent]:
         """Events recorded since index ``start`` (the runner keeps its own cursor)."""
         return self.events[start:]

@@ -23,6 +23,7 @@ import kneeclinic
 from kneeclinic.api import MODES, Controller, ControllerContext, Mode, Plant, PluginError, Reference
 from kneeclinic.calibration import Calibration, load_calibration, measure_calibration, save_calibration
 from kneeclinic.clock import FastClock, LoopClock, WallClock
+from kneeclinic.koopman.model_file import load_model
 from kneeclinic.live import LiveBuffer
 from kneeclinic.plugins import PluginRegistry
 from kneeclinic.protocols import load_protocol
@@ -59,6 +60,17 @@ class SessionConfig:
     participant_id: str | None = None
     safety: SafetyLimits = field(default_factory=SafetyLimits)
     stop_after_fault_s: float | None = 1.0
+    model_path: Path | None = None
+    """A Koopman model file for model-based controllers (``kneeclinic train`` writes them)."""
+
+
+def describe_model(model: Any | None, path: Path | None, participant_id: str) -> dict[str, Any]:
+    """The model identity recorded in a session file; ``label`` is what summaries report."""
+    if model is None:
+        return {"label": "none", "identity": "none"}
+    described = dict(model.describe())
+    own = described.get("participant") == participant_id
+    return {**described, "label": "personalized" if own else "non-personalized", "file": str(path)}
 
 
 def derive_participant_id(participant: str) -> str:
@@ -121,7 +133,8 @@ def prepare_session(config: SessionConfig, registry: PluginRegistry) -> Prepared
             f"protocol '{config.protocol}' spans {ref_lo:.0f}-{ref_hi:.0f} deg, outside the participant's "
             f"safe range {safe_lo:.0f}-{safe_hi:.0f} deg"
         )
-    context = ControllerContext(safe_range_deg=limits.safe_range_deg)
+    model = load_model(config.model_path) if config.model_path is not None else None
+    context = ControllerContext(safe_range_deg=limits.safe_range_deg, model=model)
     controller, controller_used = registry.make_controller(
         config.controller, config.controller_options, context, shared=config.options
     )
@@ -150,6 +163,7 @@ def prepare_session(config: SessionConfig, registry: PluginRegistry) -> Prepared
     metadata = _metadata(
         config, registry, participant_id, reference, plant, controller, calibration, calibration_source, started
     )
+    metadata["model"] = describe_model(model, config.model_path, participant_id)
     return PreparedSession(
         config=config,
         participant_id=participant_id,
@@ -185,7 +199,6 @@ def _metadata(
         "realtime": config.realtime,
         "protocol": {"name": reference.name or config.protocol, "kind": reference.kind, "parameters": dict(reference.params)},
         "controller": {"name": config.controller, "settings": controller.describe()},
-        "model": {"identity": "none"},
         "plant": {"name": config.plant, "participant": config.participant, "settings": plant.describe()},
         "calibration": {**calibration.to_dict(), "source": calibration_source},
         "safety": {

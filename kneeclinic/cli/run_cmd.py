@@ -40,6 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--protocol", default="sine-0.20hz-90-120", help="protocol name or TOML file")
     parser.add_argument("--mode", choices=MODES, default="passive")
     parser.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
+    parser.add_argument("--model", type=Path, help="Koopman model file for kmpc/klqr (written by kneeclinic train)")
     parser.add_argument("--out", type=Path, help="folder for the session file (default: <data dir>/<participant>/sessions)")
     parser.add_argument("--realtime", action="store_true", help="pace a simulated plant at wall-clock speed")
     parser.add_argument("--seed", type=int, default=0)
@@ -104,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
         data_dir=args.data_dir,
         out_dir=args.out,
         safety=SafetyLimits(safe_range_deg=args.safe_range),
+        model_path=args.model,
     )
     prepared = prepare_session(config, registry)
     if not args.json:
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         "participant": prepared.participant_id,
         "mode": config.mode,
         "controller": config.controller,
-        "model": "none",
+        "model": prepared.metadata["model"]["label"],
         "protocol": prepared.reference.name or config.protocol,
         "rmse_deg": summary["rmse_deg"],
         "duration_s": summary["duration_s"],

@@ -1,0 +1,126 @@
+"""Koopman MPC: the paper's therapy controller, on the participant's personalized model.
+
+Each tick: lift the recent angles (and duties) into z0 with the model's encoder, take
+the reference preview and the known EMG preview (a measured disturbance), and solve a
+condensed QP in the N future duties (``kneeclinic/control/mpc.py``). The preset
+``paper`` is the published configuration (horizon 10, q = 1, r = 0.25, OSQP) and is
+the default until a measured default replaces it; every weight, the horizon and the
+solver (``osqp`` or ``daqp``) can be set with ``--option``.
+
+A failed solve falls back to the previous plan shifted by one tick and records a
+``solver-fallback`` event; three failures in a row raise, so the supervisor takes the
+knee to the safe state.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from kneeclinic import hookimpl
+from kneeclinic.api import Controller, ControllerContext, Observation, Options, PluginError
+from kneeclinic.control.condensed import LiftedLinearModel
+from kneeclinic.control.history import ControllerHistory
+from kneeclinic.control.mpc import CondensedMpc, MpcWeights
+
+ANGLE_SCALE_DEG = 20.0
+MAX_FALLBACK_TICKS = 3
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"horizon": 10, "q": 1.0, "r": 0.25, "rate": 0.0, "terminal_weight": 1.0, "solver": "osqp"},
+}
+
+
+def lifted_linear(model: Any) -> LiftedLinearModel:
+    """The (A, B1, B2, C) of a Koopman model, in the control core's terms."""
+    return LiftedLinearModel(A=model.A, B1=model.B1, B2=model.B2, C=model.C)
+
+
+def require_model(context: ControllerContext, name: str) -> Any:
+    if context.model is None:
+        raise PluginError(f"controller '{name}' needs a Koopman model: pass --model MODEL_FILE (see kneeclinic train)")
+    return context.model
+
+
+class KoopmanMpcController(Controller):
+    """Condensed KMPC with warm-started OSQP or DAQP."""
+
+    def __init__(self, model: Any, weights: MpcWeights, solver: str, preset: str) -> None:
+        self.model = model
+        self.preset = preset
+        self.mpc = CondensedMpc(lifted_linear(model), weights, solver=solver)
+        self.history = ControllerHistory(model)
+        self._events: list[tuple[str, str]] = []
+        self.reset()
+
+    def reset(self) -> None:
+        self.history.reset()
+        self._plan: np.ndarray | None = None
+        self._failures = 0
+
+    def compute(self, observation: Observation) -> float:
+        N = self.mpc.horizon
+        if observation.reference_deg.size < N + 1:
+            raise PluginError(f"kmpc: horizon {N} needs {N + 1} reference samples, got {observation.reference_deg.size}")
+        self.history.update(observation.angle_deg, observation.previous_duty, observation.emg)
+        z0 = self.history.lifted_state()
+        reference = observation.reference_deg[1 : N + 1] / ANGLE_SCALE_DEG
+        solution = self.mpc.solve(z0, reference, self.history.emg_preview(N), observation.previous_duty)
+        if solution.qp.ok:
+            self._failures = 0
+            self._plan = solution.duties
+            return solution.duty
+        self._failures += 1
+        if self._failures >= MAX_FALLBACK_TICKS or self._plan is None:
+            raise RuntimeError(f"kmpc: the QP solver failed {self._failures} tick(s) in a row ({solution.qp.status})")
+        self._plan = np.append(self._plan[1:], self._plan[-1])
+        self._events.append(("solver-fallback", f"QP solve failed ({solution.qp.status}); using the previous plan"))
+        return float(self._plan[0])
+
+    def drain_events(self) -> list[tuple[str, str]]:
+        events, self._events = self._events, []
+        return events
+
+    def describe(self) -> dict[str, Any]:
+        w = self.mpc.weights
+        return {
+            "preset": self.preset,
+            "horizon": w.horizon,
+            "q": w.q,
+            "r": w.r,
+            "rate": w.rate,
+            "terminal_weight": w.terminal_weight,
+            "du_max": w.du_max if w.du_max is not None else "none",
+            "solver": self.mpc.solver_name,
+        }
+
+
+def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcController:
+    """Koopman MPC on a personalized model (preset 'paper'; every weight settable)."""
+    preset_name = options.str("preset", "paper")
+    if preset_name not in PRESETS:
+        raise PluginError(f"kmpc: unknown preset '{preset_name}' (available: {', '.join(PRESETS)})")
+    base = PRESETS[preset_name]
+    du_max = options.float("du_max", 0.0)
+    weights = MpcWeights(
+        horizon=options.int("horizon", base["horizon"]),
+        q=options.float("q", base["q"]),
+        r=options.float("r", base["r"]),
+        rate=options.float("rate", base["rate"]),
+        terminal_weight=options.float("terminal_weight", base["terminal_weight"]),
+        du_max=du_max if du_max > 0 else None,
+    )
+    solver = options.str("solver", base["solver"])
+    model = require_model(context, "kmpc")
+    if weights.horizon > context.preview_steps:
+        raise PluginError(f"kmpc: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
+    try:
+        return KoopmanMpcController(model, weights, solver, preset_name)
+    except ValueError as exc:
+        raise PluginError(f"kmpc: {exc}") from None
+
+
+@hookimpl
+def register_controllers(register):  # type: ignore[no-untyped-def]
+    register("kmpc", make_kmpc, "Koopman MPC on the participant's Koopman model (--model FILE)")

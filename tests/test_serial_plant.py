@@ -1,0 +1,161 @@
+"""The ``serial`` plant against the emulator on a pty: whole sessions, link faults reaching the supervisor."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeclinic.api import OptionError, PluginError
+from kneeclinic.cli.main import main
+from kneeclinic.link.faults import FaultPlan, TimedFault
+from kneeclinic.link.pty_port import PtyPort
+from kneeclinic.plugins import PluginRegistry
+from kneeclinic.session import SessionConfig, prepare_session, run_prepared
+from kneeclinic_plugins.serial_plant.assembler import TickAssembler
+from tests.serial_emulators import emulator_thread, store_calibration
+
+
+def _session(registry: PluginRegistry, data_dir: Path, plant: str, duration_s: float = 2.0, **plant_options: object):
+    config = SessionConfig(
+        participant="P1", plant=plant, plant_options=plant_options, duration_s=duration_s, data_dir=data_dir,
+    )
+    prepared = prepare_session(config, registry)
+    return prepared, run_prepared(prepared)
+
+
+TIMING_TRIPS = {"stale-data", "plant-disconnected"}
+
+
+def _session_in_time(registry: PluginRegistry, data_dir: Path, faults: FaultPlan | None = None, **plant_options: object):
+    """A 2 s session over a fresh emulator, run again (at most twice more) if a timing trip ended it.
+
+    On a loaded machine (the suite runs on 2 cores in parallel) a process may be
+    descheduled for over 75-100 ms, and the supervisor rightly trips on the silent link
+    or stale data (or the device on its watchdog). That is covered by the tests below; here
+    it would only hide what is being tested, so such a run is repeated.
+    """
+    for _ in range(3):
+        with emulator_thread(registry, faults=faults) as emu:
+            prepared, result = _session(registry, data_dir, "serial", port=emu.path, **plant_options)
+        kinds = {e.kind for e in result.events}
+        watchdog = any("watchdog" in e.message for e in result.events)
+        if result.status == "completed" or not (kinds <= TIMING_TRIPS or watchdog):
+            break
+    return prepared, result
+
+
+# --------------------------------------------------------------------------- alignment
+
+
+def test_assembler_aligns_streams_to_ticks() -> None:
+    a = TickAssembler(emg_uv_per_lsb=0.5)
+    a.add_imu(0, 90.0, 0)
+    assert a.complete(0) and not a.complete(1)
+    a.add_emg(0, np.ones((20, 2), dtype=np.int16))
+    a.add_imu(1, 91.0, 0)
+    a.add_emg(20, np.ones((20, 2), dtype=np.int16) * 2)
+    assert not a.complete(1)
+    a.add_imu(2, 92.0, 4)
+    assert a.complete(1)
+    a.add_emg(40, np.ones((20, 2), dtype=np.int16) * 3)  # already the next tick's
+    assert a.take(0)[0].tolist() == [90.0]
+    angles, emg, faults = a.take(1)
+    assert angles.tolist() == [91.0, 92.0] and faults == 4
+    assert emg.shape == (40, 2) and emg[0, 0] == 0.5 and emg[-1, 0] == 1.0
+    a.add_imu(4, 94.0, 0)  # sample 3 lost: the tick still completes, with what arrived
+    assert a.complete(2) and a.imu_missing == 1
+    angles, emg, _ = a.take(2)
+    assert angles.tolist() == [94.0] and emg.shape == (20, 2) and emg[0, 0] == 1.5
+    a.add_emg(60, np.ones((20, 2), dtype=np.int16))
+    a.add_imu(6, 96.0, 0)
+    angles, emg, _ = a.take(3)  # the whole IMU frame 5 was lost: one sample, and a gap counted
+    assert angles.tolist() == [96.0] and a.imu_missing == 2 and a.emg_missing == 0
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+def test_pid_session_over_the_pty_matches_the_simulated_leg(registry: PluginRegistry, data_dir: Path) -> None:
+    store_calibration(registry, data_dir)
+    direct, direct_result = _session(registry, data_dir, "simulated-leg")
+    prepared, result = _session_in_time(registry, data_dir)
+    stats = prepared.plant.link_stats()  # type: ignore[attr-defined]
+    assert result.status == "completed", result.events
+    assert result.ticks == direct_result.ticks == 100
+    assert result.rmse_deg == pytest.approx(direct_result.rmse_deg, abs=0.3)
+    assert stats["rejected_frames"] == 0 and stats["imu_missing"] == 0
+    assert 1.8 < result.wall_s < 3.5  # the device paced it in real time
+    assert prepared.metadata["plant"]["settings"]["firmware"].startswith("kneeclinic-emulator")
+
+
+def test_silent_device_is_reported_within_100_ms(registry: PluginRegistry, data_dir: Path) -> None:
+    store_calibration(registry, data_dir)
+    plan = FaultPlan(timed=(TimedFault.parse("silence@0.6"),))
+    with emulator_thread(registry, faults=plan) as emu:
+        prepared, result = _session(registry, data_dir, "serial", duration_s=3.0, port=emu.path)
+        watchdog = list(emu.emulator.stats.watchdog_trips)
+    assert result.status == "faulted"
+    assert result.events[0].kind in ("plant-disconnected", "stale-data")
+    assert 0.55 < result.events[0].time_s < 0.8
+    down_ms = prepared.plant.link_down_after_ms  # type: ignore[attr-defined]
+    assert down_ms is not None and down_ms <= 100.0
+    assert result.ticks < 150  # stopped one second after the trip, not at the end
+    assert watchdog == []  # the host kept sending (vent) commands: the device never needed its watchdog
+
+
+def test_corrupt_frames_are_counted_and_reported(registry: PluginRegistry, data_dir: Path) -> None:
+    store_calibration(registry, data_dir)
+    with emulator_thread(registry, faults=FaultPlan(corrupt=0.1, seed=3)) as emu:
+        prepared, result = _session(registry, data_dir, "serial", duration_s=2.0, port=emu.path, max_link_errors=3)
+    assert prepared.plant.link_stats()["rejected_frames"] > 3  # type: ignore[attr-defined]
+    assert result.status == "faulted"
+    assert result.events[0].kind == "device-fault" and "link-errors" in result.events[0].message
+
+
+def test_a_few_lost_frames_do_not_stop_a_session(registry: PluginRegistry, data_dir: Path) -> None:
+    store_calibration(registry, data_dir)
+    prepared, result = _session_in_time(registry, data_dir, FaultPlan(drop=0.01, corrupt=0.01, seed=4))
+    assert result.status == "completed", result.events
+    assert prepared.plant.link_stats()["rejected_frames"] > 0  # type: ignore[attr-defined]
+    assert result.ticks == 100
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_port_is_required(registry: PluginRegistry) -> None:
+    with pytest.raises(OptionError, match="port"):
+        registry.make_plant("serial", {"participant": "P1"})
+
+
+def test_missing_port_is_a_clear_error(registry: PluginRegistry, tmp_path: Path) -> None:
+    with pytest.raises(PluginError, match="cannot open"):
+        registry.make_plant("serial", {"port": str(tmp_path / "ttyNOPE")})
+
+
+def test_a_port_with_no_device_behind_it_times_out(registry: PluginRegistry) -> None:
+    port = PtyPort.open()
+    try:
+        with pytest.raises(PluginError, match="no answer"):
+            registry.make_plant("serial", {"port": port.path, "connect_timeout_s": "0.3"})
+    finally:
+        port.close()
+
+
+def test_loop_url_opens_but_is_no_device(registry: PluginRegistry) -> None:
+    with pytest.raises(PluginError, match="no answer"):
+        registry.make_plant("serial", {"port": "loop://", "connect_timeout_s": "0.3"})
+
+
+def test_bad_timeout_is_refused(registry: PluginRegistry) -> None:
+    with pytest.raises(PluginError, match="timeout_ms"):
+        registry.make_plant("serial", {"port": "loop://", "timeout_ms": "500"})
+
+
+def test_ports_command_lists_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["ports", "--json"]) == 0
+    ports = json.loads(capsys.readouterr().out)["ports"]
+    assert isinstance(ports, list) and all("device" in p for p in ports)
