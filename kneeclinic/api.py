@@ -289,6 +289,14 @@ class ControllerContext:
     """A loaded Koopman model for model-based controllers, or None."""
     preview_steps: int = 50
 
+    def require_model(self, controller: str) -> Any:
+        """The model, or a clear error for a model-based controller started without one."""
+        if self.model is None:
+            raise PluginError(
+                f"controller '{controller}' needs a Koopman model: pass --model MODEL_FILE (see kneeclinic train)"
+            )
+        return self.model
+
 
 class Controller(abc.ABC):
     """Computes a duty command from an observation, once per tick."""

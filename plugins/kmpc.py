@@ -23,24 +23,13 @@ from kneeclinic.api import Controller, ControllerContext, Observation, Options, 
 from kneeclinic.control.condensed import LiftedLinearModel
 from kneeclinic.control.history import ControllerHistory
 from kneeclinic.control.mpc import CondensedMpc, MpcWeights
+from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
 
-ANGLE_SCALE_DEG = 20.0
 MAX_FALLBACK_TICKS = 3
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"horizon": 10, "q": 1.0, "r": 0.25, "rate": 0.0, "terminal_weight": 1.0, "solver": "osqp"},
 }
-
-
-def lifted_linear(model: Any) -> LiftedLinearModel:
-    """The (A, B1, B2, C) of a Koopman model, in the control core's terms."""
-    return LiftedLinearModel(A=model.A, B1=model.B1, B2=model.B2, C=model.C)
-
-
-def require_model(context: ControllerContext, name: str) -> Any:
-    if context.model is None:
-        raise PluginError(f"controller '{name}' needs a Koopman model: pass --model MODEL_FILE (see kneeclinic train)")
-    return context.model
 
 
 class KoopmanMpcController(Controller):
@@ -49,7 +38,7 @@ class KoopmanMpcController(Controller):
     def __init__(self, model: Any, weights: MpcWeights, solver: str, preset: str) -> None:
         self.model = model
         self.preset = preset
-        self.mpc = CondensedMpc(lifted_linear(model), weights, solver=solver)
+        self.mpc = CondensedMpc(LiftedLinearModel.of(model), weights, solver=solver)
         self.history = ControllerHistory(model)
         self._events: list[tuple[str, str]] = []
         self.reset()
@@ -112,7 +101,7 @@ def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcControl
         du_max=du_max if du_max > 0 else None,
     )
     solver = options.str("solver", base["solver"])
-    model = require_model(context, "kmpc")
+    model = context.require_model("kmpc")
     if weights.horizon > context.preview_steps:
         raise PluginError(f"kmpc: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
     try:

@@ -12,6 +12,7 @@ so they are built once per model; each tick then only forms the QP's linear term
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +46,11 @@ class LiftedLinearModel:
         for name in ("A", "B1", "B2", "C"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ModelShapeError(f"{name} holds non-finite values")
+
+    @classmethod
+    def of(cls, model: Any) -> LiftedLinearModel:
+        """The (A, B1, B2, C) of a trained Koopman model (``kneeclinic.koopman.inference.KoopmanModel``)."""
+        return cls(A=model.A, B1=model.B1, B2=model.B2, C=model.C)
 
     @property
     def state_dim(self) -> int:

@@ -1,4 +1,4 @@
-"""The kmpc controller plugin through the real runner: model loading, settings, solver failure."""
+"""The kmpc and klqr controller plugins through the real runner: models, settings, solver failure."""
 
 from __future__ import annotations
 
@@ -109,3 +109,17 @@ def test_emg_preview_is_the_delayed_feature_then_held() -> None:
     np.testing.assert_array_equal(preview[:11, 0], np.arange(19, 30))
     np.testing.assert_array_equal(preview[11:, 0], 29)
     assert ControllerHistory(integrator_model(emg=False)).emg_preview(5).shape == (5, 0)
+
+
+def test_klqr_runs_a_session_and_records_its_gain(model_file: Path, tmp_path: Path, capsys) -> None:
+    code, record = run(["run", "--participant", "P4", "--controller", "klqr", "--model", str(model_file),
+                        "--option", "r=1.0", "--duration", "5", "--json", "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 0 and record["controller"] == "klqr"
+    with SessionFile.open(record["file"]) as session:
+        settings = session.metadata["controller"]["settings"]
+        assert settings["r"] == 1.0 and settings["gain_norm"] > 0
+
+
+def test_klqr_without_a_model_is_refused_clearly(tmp_path: Path, capsys) -> None:
+    assert main(["run", "--participant", "P4", "--controller", "klqr", "--data-dir", str(tmp_path / "d")]) == 2
+    assert "needs a Koopman model" in capsys.readouterr().err
