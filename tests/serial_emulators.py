@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from kneeclinic.calibration import measure_calibration, save_calibration
@@ -27,6 +28,22 @@ class RunningEmulator:
     emulator: DeviceEmulator
     path: str
     thread: threading.Thread
+    ended: list[str] = field(default_factory=list)
+    """Why :meth:`DeviceEmulator.serve` returned (empty while it serves)."""
+    error: list[BaseException] = field(default_factory=list)
+    """An exception that ended the serving thread (a test should assert this stays empty)."""
+
+
+def _emulator(
+    registry: PluginRegistry, participant: str, faults: FaultPlan | None, hard_limits_deg: tuple[float, float] | None,
+) -> DeviceEmulator:
+    plant, _ = registry.make_plant("simulated-leg", {"participant": participant})
+    return DeviceEmulator(
+        plant,
+        faults=faults,
+        resolve_reference=lambda name: load_protocol(name, registry),
+        hard_limits_deg=hard_limits_deg or plant.hard_limits_deg,
+    )
 
 
 @contextmanager
@@ -34,24 +51,77 @@ def emulator_thread(
     registry: PluginRegistry, *, participant: str = "P1", faults: FaultPlan | None = None,
     hard_limits_deg: tuple[float, float] | None = None,
 ) -> Iterator[RunningEmulator]:
-    """An emulator on a fresh pty, served by a daemon thread until the block ends."""
-    plant, _ = registry.make_plant("simulated-leg", {"participant": participant})
-    emulator = DeviceEmulator(
-        plant,
-        faults=faults,
-        resolve_reference=lambda name: load_protocol(name, registry),
-        hard_limits_deg=hard_limits_deg or plant.hard_limits_deg,
-    )
+    """An emulator on a fresh pty, served by a daemon thread until the block ends.
+
+    When ``serve`` returns by itself (a ``disconnect`` fault) the thread closes the pty
+    at once, as ``kneeclinic emulate`` does on exit, so the host sees the port vanish.
+    """
+    emulator = _emulator(registry, participant, faults, hard_limits_deg)
     port = PtyPort.open()
     stop = threading.Event()
-    thread = threading.Thread(target=emulator.serve, args=(port.master_fd, stop), daemon=True)
+    ended: list[str] = []
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            ended.append(emulator.serve(port.master_fd, stop))
+        except BaseException as exc:  # recorded for the test, not lost in a thread
+            errors.append(exc)
+        finally:
+            port.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     try:
-        yield RunningEmulator(emulator, port.path, thread)
+        yield RunningEmulator(emulator, port.path, thread, ended, errors)
     finally:
         stop.set()
         thread.join(2.0)
-        port.close()
+        if thread.is_alive():  # never closes an fd twice: the thread owns the pty until it ends
+            port.close()
+
+
+@contextmanager
+def emulator_socket(
+    registry: PluginRegistry, *, participant: str = "P1", faults: FaultPlan | None = None,
+) -> Iterator[RunningEmulator]:
+    """An emulator behind a TCP socket on 127.0.0.1 (``path`` is its ``socket://`` URL).
+
+    The emulator serves any file descriptor, so the accepted connection's socket is
+    handed to :meth:`DeviceEmulator.serve` directly: one connection, served until the
+    block ends, the host hangs up, or a ``disconnect`` fault closes it.
+    """
+    emulator = _emulator(registry, participant, faults, None)
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(0.05)
+    port = listener.getsockname()[1]
+    stop = threading.Event()
+    ended: list[str] = []
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            while not stop.is_set():
+                try:
+                    connection, _ = listener.accept()
+                except TimeoutError:
+                    continue
+                with connection:
+                    connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    ended.append(emulator.serve(connection.fileno(), stop))
+                return
+        except BaseException as exc:
+            errors.append(exc)
+        finally:
+            listener.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield RunningEmulator(emulator, f"socket://127.0.0.1:{port}", thread, ended, errors)
+    finally:
+        stop.set()
+        thread.join(2.0)
 
 
 @contextmanager

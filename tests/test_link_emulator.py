@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 import pytest
 
-from kneeclinic.link.connection import LinkConnection
+from kneeclinic.link.connection import LinkConnection, LinkLost
 from kneeclinic.link.faults import FaultPlan, TimedFault
 from kneeclinic.link.messages import (
     PROTOCOL_MAJOR,
@@ -41,7 +42,9 @@ def _start(link: LinkConnection, token: int = 5) -> list[Message]:
     end = time.monotonic() + 1.0
     while not any(isinstance(x, Imu) for x in messages) and time.monotonic() < end:
         messages += [x for x in link.receive(0.01) if not isinstance(x, Status)]
-    assert [type(x) for x in messages] == [Started, Imu] and messages[0].token == token  # type: ignore[union-attr]
+    # on a loaded machine the first stream frames may come in the same read: only the order is asserted
+    assert [type(x) for x in messages[:2]] == [Started, Imu] and messages[0].token == token  # type: ignore[union-attr]
+    assert messages[1].index == 0  # type: ignore[union-attr]
     return messages
 
 
@@ -73,9 +76,9 @@ def test_handshake_reports_version_and_limits(registry: PluginRegistry) -> None:
 def test_streams_at_100_and_2000_hz_in_real_time(registry: PluginRegistry) -> None:
     with emulator_thread(registry) as emu:
         link = LinkConnection.open(emu.path)
-        _start(link)
+        early = _start(link)[2:]  # stream frames that came in the same read as STARTED and IMU 0
         t0 = time.monotonic()
-        messages = _drive(link, 25, 0.0)
+        messages = early + _drive(link, 25, 0.0)
         elapsed = time.monotonic() - t0
         link.send(Stop())
         link.close()
@@ -178,3 +181,95 @@ def test_a_deaf_device_vents_on_its_own_watchdog(registry: PluginRegistry) -> No
     assert len(trips) == 1 and 0.15 < trips[0].last_command_s < 0.25
     assert trips[0].vent_from_s - trips[0].last_command_s <= 0.100
     assert [x for x in messages if isinstance(x, Imu)][-1].faults & Fault.WATCHDOG
+
+
+def test_delay_window_delivers_held_frames_late_in_order_and_intact(registry: PluginRegistry) -> None:
+    """``delay`` holds every frame sent in the window and releases them when it ends: late, but nothing lost."""
+    at_s, duration_s = 0.2, 0.15
+    with emulator_thread(registry, faults=FaultPlan(timed=(TimedFault("delay", at_s, duration_s),))) as emu:
+        link = LinkConnection.open(emu.path)
+        link.send(Start(1, 100, "passive", 0, ""))
+        arrivals: list[tuple[float, Message]] = []
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end:
+            messages = link.receive(0.01)
+            now = time.monotonic()
+            arrivals += [(now, x) for x in messages]
+        t0 = emu.emulator._t0  # the device's START instant, on the same monotonic clock
+        rejected = link.rejected
+        link.close()
+    imu = [(t, x) for t, x in arrivals if isinstance(x, Imu)]
+    emg = [x for _, x in arrivals if isinstance(x, Emg)]
+    # intact and in order: every sample once, none rejected, none lost by the device
+    assert [x.index for _, x in imu] == list(range(len(imu))) and len(imu) > 45
+    assert [x.first_index for x in emg] == list(range(0, 20 * len(emg), 20))
+    assert rejected == 0 and emu.emulator.stats.frames_lost == 0
+    # late: a sample taken inside the window cannot arrive before the window ends
+    held = [(t, x) for t, x in imu if at_s <= x.index / 100 < at_s + duration_s]
+    assert len(held) >= 10
+    assert all(t - t0 >= at_s + duration_s for t, _ in held)
+    assert max(t - t0 - x.index / 100 for t, x in held) >= 0.8 * duration_s
+
+
+def test_disconnect_fault_closes_the_port(registry: PluginRegistry) -> None:
+    with emulator_thread(registry, faults=FaultPlan(timed=(TimedFault("disconnect", 0.3),))) as emu:
+        link = LinkConnection.open(emu.path)
+        _start(link)
+        imu: list[Imu] = []
+        with pytest.raises(LinkLost, match="reading from"):
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                imu += [x for x in link.receive(0.01) if isinstance(x, Imu)]
+        link.close()
+        assert emu.thread.join(1.0) is None and not emu.thread.is_alive()
+    assert emu.ended == ["disconnect fault injected"] and emu.error == []
+    assert imu and imu[-1].index <= 35  # streamed up to the cut (0.3 s = IMU 30), not beyond
+
+
+def test_watchdog_latch_holds_the_actuator_vented_until_a_valid_vent_command(registry: PluginRegistry) -> None:
+    """What the participant actually got, tick by tick, and which command was in force then."""
+    with emulator_thread(registry) as emu:
+        device = emu.emulator
+        applied: list[tuple[int, int, float, bool]] = []
+        participant_step = device.participant.step
+
+        def recording_step(duty: float, *, vent: bool = False):  # type: ignore[no-untyped-def]
+            command = device._command
+            applied.append((device._next_tick, command.seq if command is not None else -1, round(duty, 6), vent))
+            return participant_step(duty, vent=vent)
+
+        device.participant.step = recording_step  # type: ignore[method-assign]
+        link = LinkConnection.open(emu.path)
+        _start(link)
+        messages = _drive(link, 10, 0.4)
+        messages += _collect(link, 0.25)  # the host falls silent: the watchdog vents and latches
+        for seq, duty, vent in ((200, 0.4, False), (201, math.nan, True), (202, 0.4, False), (203, 0.0, True)):
+            link.send(Command(seq, duty, vent))
+            messages += _collect(link, 0.05)
+        for seq in range(204, 209):  # driving again, with a heartbeat every 20 ms
+            link.send(Command(seq, 0.4, False))
+            messages += _collect(link, 0.02)
+        trips = list(device.stats.watchdog_trips)
+        link.send(Start(9, 100, "passive", 0, ""))  # a new session re-arms too
+        restarted = _collect(link, 0.05)
+        link.close()
+    assert trips and 0.15 < trips[0].vent_from_s < 0.4
+    # a host descheduled for 100 ms on a loaded machine would trip it again: judge only the ticks before that
+    end_tick = round(trips[1].vent_from_s / 0.02) if len(trips) > 1 else 1 << 30
+
+    def used(seqs: set[int]) -> list[tuple[float, bool]]:
+        return [(duty, vent) for m, seq, duty, vent in applied if seq in seqs and m < end_tick]
+
+    assert used(set(range(10))) and all(x == (0.4, False) for x in used(set(range(9))))
+    # latched: a driving command, an invalid vent command and another driving command all leave it vented
+    assert used({200, 201, 202}) and all(x == (0.0, True) for x in used({200, 201, 202}))
+    assert used({203}) and all(x == (0.0, True) for x in used({203}))
+    # a valid vent command cleared the latch: the next driving commands drive again
+    driving = used(set(range(204, 209)))
+    assert driving and all(x == (0.4, False) for x in driving)
+    imu = [x for x in messages if isinstance(x, Imu) and x.index <= 2 * end_tick]
+    assert all(x.faults & Fault.WATCHDOG for x in imu if x.command_seq in (200, 201, 202))
+    assert not any(x.faults & Fault.WATCHDOG for x in imu if 203 <= x.command_seq < 209)
+    started = next(i for i, x in enumerate(restarted) if isinstance(x, Started) and x.token == 9)
+    fresh = [x for x in restarted[started:] if isinstance(x, Imu)]  # before STARTED: the old session's tail
+    assert fresh and fresh[0].index == 0 and not fresh[0].faults & Fault.WATCHDOG

@@ -15,7 +15,8 @@ from kneeclinic.link.pty_port import PtyPort
 from kneeclinic.plugins import PluginRegistry
 from kneeclinic.session import SessionConfig, prepare_session, run_prepared
 from kneeclinic_plugins.serial_plant.assembler import TickAssembler
-from tests.serial_emulators import emulator_thread, store_calibration
+from kneeclinic.store.reader import SessionFile
+from tests.serial_emulators import emulator_socket, emulator_thread, store_calibration, wait_for
 
 
 def _session(registry: PluginRegistry, data_dir: Path, plant: str, duration_s: float = 2.0, **plant_options: object):
@@ -159,3 +160,96 @@ def test_ports_command_lists_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["ports", "--json"]) == 0
     ports = json.loads(capsys.readouterr().out)["ports"]
     assert isinstance(ports, list) and all("device" in p for p in ports)
+
+
+# --------------------------------------------------------------------------- delay, disconnect, TCP
+
+
+def test_a_short_delay_is_delivered_late_but_intact(registry: PluginRegistry, data_dir: Path) -> None:
+    """Frames held for 40 ms (less than ``timeout_ms`` and the 100 ms stale limit) cost nothing: no trip, no loss."""
+    store_calibration(registry, data_dir)
+    plan = FaultPlan(timed=(TimedFault("delay", 0.8, 0.04),))
+    prepared, result = _session_in_time(registry, data_dir, plan)
+    stats = prepared.plant.link_stats()  # type: ignore[attr-defined]
+    assert result.status == "completed", result.events
+    assert result.ticks == 100
+    # the held frames were released in order and filed by index: not one sample missing or rejected
+    assert stats["imu_missing"] == 0 and stats["emg_missing"] == 0 and stats["rejected_frames"] == 0
+
+
+def _first_trip_after(registry: PluginRegistry, data_dir: Path, faults: FaultPlan, after_s: float, **options: object):
+    """A session whose first event comes no earlier than the fault (at most three tries: see ``_session_in_time``)."""
+    for _ in range(3):
+        with emulator_thread(registry, faults=faults) as emu:
+            prepared, result = _session(registry, data_dir, "serial", duration_s=3.0, port=emu.path, **options)
+        if result.events and result.events[0].time_s >= after_s:
+            break
+    return prepared, result, emu
+
+
+def test_a_long_delay_trips_as_a_lost_link_and_the_burst_arrives_intact(registry: PluginRegistry, data_dir: Path) -> None:
+    """Held for 300 ms, the link is silent, exactly as ``silence``, until the burst: the supervisor trips at once.
+
+    The silence timeout (75 ms) comes before the stale-data limit (100 ms), so the trip is
+    ``plant-disconnected`` (``stale-data`` is accepted: they race only on a loaded machine).
+    """
+    store_calibration(registry, data_dir)
+    plan = FaultPlan(timed=(TimedFault("delay", 0.6, 0.3),))
+    prepared, result, emu = _first_trip_after(registry, data_dir, plan, 0.6)
+    plant = prepared.plant
+    assert result.status == "faulted"
+    assert result.events[0].kind in ("plant-disconnected", "stale-data"), result.events
+    assert 0.6 <= result.events[0].time_s < 0.9  # before the burst came (0.9 s)
+    assert plant.link_down_after_ms is not None and plant.link_down_after_ms <= 100.0  # type: ignore[attr-defined]
+    assert result.ticks > 75  # the loop ran on (vented) after the trip and took in the burst
+    stats = plant.link_stats()  # type: ignore[attr-defined]
+    assert stats["imu_missing"] == 0 and stats["emg_missing"] == 0 and stats["rejected_frames"] == 0
+    # the device heard every (vent) command throughout: the host, not the device's watchdog, made it safe
+    assert emu.emulator.stats.watchdog_trips == [] and emu.emulator.stats.frames_lost == 0
+    assert emu.error == []
+
+
+def test_a_disconnect_fault_ends_the_session_with_the_file_up_to_the_cut(registry: PluginRegistry, data_dir: Path) -> None:
+    store_calibration(registry, data_dir)
+    plan = FaultPlan(timed=(TimedFault("disconnect", 1.0),))
+    prepared, result, emu = _first_trip_after(registry, data_dir, plan, 0.95)
+    assert emu.ended == ["disconnect fault injected"] and emu.error == []
+    assert result.status == "faulted"
+    (event,) = result.events
+    assert event.kind == "plant-disconnected" and "lost its link" in event.message
+    assert prepared.plant.lost_at_s is not None  # type: ignore[attr-defined]  # the port failed: PlantDisconnected
+    assert 1.0 <= event.time_s < 1.2
+    with SessionFile.open(prepared.path) as session:
+        control = session.control
+        events = session.events
+        summary = session.summary
+    assert summary is not None and summary["status"] == "faulted"
+    ticks = len(control["time_s"])
+    assert ticks == result.ticks and 48 <= ticks <= 60  # everything up to the cut at 1.0 s, nothing after it
+    assert abs(event.time_s - control["time_s"][-1]) <= 0.021
+    assert [e.kind for e in events] == ["plant-disconnected"]
+    assert (control["safety_state"] == 0).all()  # armed until the cut, and no tick recorded after it
+
+
+def test_a_session_over_a_tcp_socket(registry: PluginRegistry, data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--option port=socket://127.0.0.1:PORT``: the emulator serves an accepted loopback connection."""
+    store_calibration(registry, data_dir)
+    out = data_dir / "out"
+    for _ in range(3):  # a timing trip on a loaded machine is retried, as in _session_in_time
+        with emulator_socket(registry) as emu:
+            code = main([
+                "run", "--plant", "serial", "--option", f"port={emu.path}", "--participant", "P1",
+                "--duration", "1", "--data-dir", str(data_dir), "--out", str(out), "--json",
+            ])
+            summary = json.loads(capsys.readouterr().out)
+            assert wait_for(lambda: emu.ended != [], 2.0)  # the host hung up: the emulator saw it and returned
+        if code == 0 or not {e["kind"] for e in summary["events"]} <= TIMING_TRIPS:
+            break
+    assert code == 0 and summary["status"] == "completed", summary["events"]
+    assert emu.ended == ["the host closed the link"] and emu.error == []
+    stats = emu.emulator.stats
+    assert stats.starts == 1 and stats.ticks >= 50 and stats.commands_ok >= 50
+    assert emu.emulator.parser.stats.rejected == 0
+    with SessionFile.open(summary["file"]) as session:
+        assert session.completed and session.n_ticks == 50
+        assert session.metadata["plant"]["settings"]["port"] == emu.path

@@ -16,7 +16,8 @@ one (counted as a late command). The firmware rules live here too:
   (HARD_LIMIT for that tick), judged on the device's own angle measurement;
 - **invalid commands** (NaN, outside [-1, 1]) vent for the tick and do not feed the watchdog.
 
-:meth:`DeviceEmulator.serve` runs it on a file descriptor (a pty master); the
+:meth:`DeviceEmulator.serve` runs it on a file descriptor (a pty master, or a
+connected socket, which it serves until the host hangs up); the
 ``kneeclinic emulate`` command wraps it. Fault injection: :mod:`kneeclinic.link.faults`.
 """
 
@@ -147,14 +148,19 @@ class DeviceEmulator:
         self._latched = Fault.NONE
         self._angle_deg = math.nan
         self._next_status = 0.0
+        self._hung_up = False
 
     # ------------------------------------------------------------------ serving
     def serve(self, fd: int, stop: threading.Event) -> str:
-        """Run until ``stop`` is set or a ``disconnect`` fault fires; returns why it ended."""
+        """Run until ``stop`` is set, a ``disconnect`` fault fires or a socket's host hangs up; returns why it ended."""
         self._fd = fd
         os.set_blocking(fd, False)
         self._next_status = time.monotonic()
+        self._hung_up = False
         while not stop.is_set():
+            if self._hung_up:
+                self._vent_participant()
+                return "the host closed the link"
             now = time.monotonic()
             if self._streaming and self.faults.active("disconnect", now - self._t0):
                 self._vent_participant()
@@ -191,11 +197,17 @@ class DeviceEmulator:
             data = os.read(self._fd, 4096)
         except BlockingIOError:
             return
+        except ConnectionResetError:
+            self._hung_up = True
+            return
         except OSError as exc:
             if exc.errno == errno.EIO:  # no host has the port open: nothing to hear
                 time.sleep(0.005)
                 return
             raise
+        if not data:  # end of file: only a socket does this (a pty master reads EIO), and its host is gone
+            self._hung_up = True
+            return
         if self._streaming and self.faults.active("deaf", now - self._t0):
             return
         for packet in self.parser.feed(data):
@@ -337,6 +349,7 @@ class DeviceEmulator:
         if self._streaming and self.faults.active("delay", t):
             self._held.append(frame)
             return
+        self._release_held()  # what a delay window held goes out before anything sent after it
         mangled = self.faults.mangle(frame)
         if mangled is None:
             self.stats.frames_lost += 1
@@ -350,15 +363,22 @@ class DeviceEmulator:
         self._tx += frame
         self.stats.frames_sent += 1
 
+    def _release_held(self) -> None:
+        for frame in self._held:
+            self._queue_tx(frame)
+        self._held.clear()
+
     def _flush(self, now: float) -> None:
         if self._held and not (self._streaming and self.faults.active("delay", now - self._t0)):
-            for frame in self._held:
-                self._queue_tx(frame)
-            self._held.clear()
+            self._release_held()
         while self._tx:
             try:
                 written = os.write(self._fd, self._tx)
             except (BlockingIOError, InterruptedError):
+                return
+            except (BrokenPipeError, ConnectionResetError):  # a socket whose host is gone
+                self._tx.clear()
+                self._hung_up = True
                 return
             except OSError as exc:
                 if exc.errno == errno.EIO:
