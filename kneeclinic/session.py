@@ -161,9 +161,8 @@ def prepare_session(config: SessionConfig, registry: PluginRegistry) -> Prepared
         limits, hard_limits_deg=plant.hard_limits_deg, measures_pressure=plant.measures_pressure
     )
     metadata = _metadata(
-        config, registry, participant_id, reference, plant, controller, calibration, calibration_source, started
+        config, registry, participant_id, reference, plant, controller, calibration, calibration_source, started, model
     )
-    metadata["model"] = describe_model(model, config.model_path, participant_id)
     return PreparedSession(
         config=config,
         participant_id=participant_id,
@@ -188,6 +187,7 @@ def _metadata(
     calibration: Calibration,
     calibration_source: str,
     started: datetime,
+    model: Any | None,
 ) -> dict[str, Any]:
     limits = config.safety
     return {
@@ -199,6 +199,7 @@ def _metadata(
         "realtime": config.realtime,
         "protocol": {"name": reference.name or config.protocol, "kind": reference.kind, "parameters": dict(reference.params)},
         "controller": {"name": config.controller, "settings": controller.describe()},
+        "model": describe_model(model, config.model_path, participant_id),
         "plant": {"name": config.plant, "participant": config.participant, "settings": plant.describe()},
         "calibration": {**calibration.to_dict(), "source": calibration_source},
         "safety": {

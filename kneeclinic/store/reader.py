@@ -422,11 +422,11 @@ def _group_to_dict(group: h5py.Group) -> dict[str, Any]:
 
 
 def _name_of(value: Any) -> str | None:
-    """A metadata entry's name: the entry itself when a string, else its ``name`` field."""
+    """A metadata entry's name: the entry itself when a string, else its ``name`` (or ``label``) field."""
     if value is None:
         return None
     if isinstance(value, Mapping):
-        name = value.get("name")
+        name = value.get("name", value.get("label"))
         return None if name is None else str(name)
     return str(value)
 
