@@ -1,8 +1,11 @@
 """``kneeclinic bench``: can this computer run the 50 Hz loop with a wide margin?
 
 Measures, on the simulated leg:
+- training throughput: a short PID collection, then a ``paper``-preset Koopman model
+  trained on it (seconds per epoch), unless ``--model FILE`` gives one;
 - per controller, the control tick's compute time (controller alone, and the whole
-  host-side tick: EMG features, supervisor, controller, recording) as p50/p99/max;
+  host-side tick: EMG features, supervisor, controller, recording) as p50/p99/max, and
+  for controllers that report them, each stage (lifting, condensing, solving);
 - simulation speed: a full session (plant, EMG synthesis and processing, safety,
   HDF5 writing) as a multiple of real time.
 Figures come from real sessions written to a temporary folder, seeded.
@@ -11,7 +14,7 @@ Figures come from real sessions written to a temporary folder, seeded.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +22,7 @@ import numpy as np
 
 from kneeclinic.api import PluginError
 from kneeclinic.plugins import PluginRegistry
-from kneeclinic.session import SessionConfig, run_session
+from kneeclinic.session import SessionConfig, derive_participant_id, run_session
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,33 @@ class Percentiles:
         return {"p50": self.p50_ms, "p99": self.p99_ms, "max": self.max_ms}
 
 
+def train_bench_model(
+    registry: PluginRegistry, participant: str, folder: Path, *, seed: int = 0, epochs: int = 30
+) -> tuple[Path, dict[str, Any]]:
+    """Collect 2 passive + 2 active 30 s PID groups, train a paper-preset model; return it and its timing."""
+    from kneeclinic.koopman.collection import collect_paper_sessions
+    from kneeclinic.koopman.model_file import save_model
+    from kneeclinic.koopman.pipeline import train_from_sessions
+    from kneeclinic.koopman.presets import preset
+
+    paths = collect_paper_sessions(participant, folder / "collection", registry=registry, groups=2, duration_s=30.0,
+                                   seed=seed)
+    config = replace(preset("paper"), max_epochs=epochs, patience=epochs, seed=seed)
+    trained = train_from_sessions(paths, config, participant=derive_participant_id(participant))
+    path = folder / "bench-model.h5"
+    save_model(trained.model, path)
+    training = {
+        "preset": "paper",
+        "sessions": len(paths),
+        "session_s": 30.0,
+        "epochs": trained.epochs_run,
+        "train_seconds": trained.train_seconds,
+        "seconds_per_epoch": trained.train_seconds / max(trained.epochs_run, 1),
+        "val_rmse_deg_last": trained.val_rmse_deg_by_step[-1],
+    }
+    return path, training
+
+
 def bench(
     registry: PluginRegistry,
     *,
@@ -48,15 +78,23 @@ def bench(
     repeats: int = 3,
     seed: int = 0,
     controllers: list[str] | None = None,
+    model_path: Path | None = None,
+    train_epochs: int = 30,
 ) -> dict[str, Any]:
     """Run the benchmark and return its figures (one JSON-able dict)."""
     names = controllers or registry.names("controller")
     report: dict[str, Any] = {"participant": participant, "duration_s": duration_s, "repeats": repeats, "controllers": {}}
     speed: list[float] = []
     with tempfile.TemporaryDirectory(prefix="kneeclinic-bench-") as tmp:
+        if model_path is None:
+            model_path, report["training"] = train_bench_model(
+                registry, participant, Path(tmp), seed=seed, epochs=train_epochs
+            )
+        report["model"] = str(model_path)
         for name in names:
             controller_ms: list[np.ndarray] = []
             tick_ms: list[np.ndarray] = []
+            stages: dict[str, list[np.ndarray]] = {}
             try:
                 for repeat in range(repeats):
                     config = SessionConfig(
@@ -65,10 +103,15 @@ def bench(
                         duration_s=duration_s,
                         seed=seed + repeat,
                         data_dir=Path(tmp),
+                        model_path=model_path,
                     )
-                    _, result = run_session(config, registry)
+                    prepared, result = run_session(config, registry)
                     controller_ms.append(result.controller_ms)
                     tick_ms.append(result.tick_ms)
+                    stage_timings = getattr(prepared.controller, "stage_timings", None)
+                    if callable(stage_timings):
+                        for stage, values in stage_timings().items():
+                            stages.setdefault(stage, []).append(values)
                     if name == "pid":
                         speed.append(result.duration_s / result.wall_s)
             except PluginError as exc:
@@ -77,6 +120,7 @@ def bench(
             report["controllers"][name] = {
                 "controller_ms": Percentiles.of(np.concatenate(controller_ms)).as_dict(),
                 "tick_ms": Percentiles.of(np.concatenate(tick_ms)).as_dict(),
+                "stages_ms": {stage: Percentiles.of(np.concatenate(v)).as_dict() for stage, v in stages.items()},
                 "budget_ms": 20.0,
             }
     if speed:
@@ -90,8 +134,16 @@ def bench(
 
 
 def format_report(report: dict[str, Any]) -> str:
-    lines = [f"control tick compute time, ms (participant {report['participant']}, "
-             f"{report['repeats']} x {report['duration_s']:.0f} s sessions; budget 20 ms):"]
+    lines = []
+    training = report.get("training")
+    if training:
+        lines.append(
+            f"training ({training['preset']} preset, {training['sessions']} x {training['session_s']:.0f} s sessions): "
+            f"{training['epochs']} epochs in {training['train_seconds']:.1f} s "
+            f"({training['seconds_per_epoch']:.2f} s/epoch), step-16 validation RMSE {training['val_rmse_deg_last']:.2f} deg"
+        )
+    lines.append(f"control tick compute time, ms (participant {report['participant']}, "
+                 f"{report['repeats']} x {report['duration_s']:.0f} s sessions; budget 20 ms):")
     lines.append(f"  {'controller':<16} {'ctrl p50':>9} {'ctrl p99':>9} {'ctrl max':>9} {'tick p50':>9} {'tick p99':>9} {'tick max':>9}")
     for name, row in report["controllers"].items():
         if "skipped" in row:
@@ -101,6 +153,8 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(
             f"  {name:<16} {c['p50']:9.4f} {c['p99']:9.4f} {c['max']:9.4f} {t['p50']:9.4f} {t['p99']:9.4f} {t['max']:9.4f}"
         )
+        for stage, s in row.get("stages_ms", {}).items():
+            lines.append(f"    {stage:<14} {s['p50']:9.4f} {s['p99']:9.4f} {s['max']:9.4f}")
     sim = report.get("simulation")
     if sim:
         lines.append(

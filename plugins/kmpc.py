@@ -2,10 +2,22 @@
 
 Each tick: lift the recent angles (and duties) into z0 with the model's encoder, take
 the reference preview and the known EMG preview (a measured disturbance), and solve a
-condensed QP in the N future duties (``kneeclinic/control/mpc.py``). The preset
-``paper`` is the published configuration (horizon 10, q = 1, r = 0.25, OSQP) and is
-the default until a measured default replaces it; every weight, the horizon and the
-solver (``osqp`` or ``daqp``) can be set with ``--option``.
+condensed QP in the N future duties (``kneeclinic/control/mpc.py``).
+
+Presets (``--option preset=NAME``; every weight, the horizon and the solver, ``osqp``
+or ``daqp``, can still be set on top with ``--option``):
+
+- ``default`` (the default): horizon 50 (1 s, the whole reference preview), q = 1,
+  r = 0.01, no rate penalty, no terminal weight, OSQP. Chosen from a passive sweep of
+  horizon x r x rate x terminal weight on P1-P3 (``benchmarks/kmpc_table.py --sweep``,
+  ``docs/kmpc.md``): the horizon dominates, because the pneumatic actuator answers a
+  duty step only after 0.2-0.4 s and the personalized models (identified from PID
+  closed-loop data) even predict the first ~15 ticks of a duty step going the wrong
+  way, so a 10-tick horizon cannot see its own effect; r = 0.25 on the scaled angle
+  (deg / 20) outweighs degrees of tracking error. Rate penalty and terminal weight
+  changed the mean RMSE by less than the seed-to-seed spread, so both are off.
+- ``paper``: the published configuration (horizon 10, q = 1, r = 0.25, OSQP). On the
+  simulated presets it does not track (RMSE 12-17 degrees passive, safety trips).
 
 A failed solve falls back to the previous plan shifted by one tick and records a
 ``solver-fallback`` event; three failures in a row raise, so the supervisor takes the
@@ -14,6 +26,7 @@ knee to the safe state.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -27,7 +40,10 @@ from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
 
 MAX_FALLBACK_TICKS = 3
 
+DEFAULT_PRESET = "default"
+
 PRESETS: dict[str, dict[str, Any]] = {
+    "default": {"horizon": 50, "q": 1.0, "r": 0.01, "rate": 0.0, "terminal_weight": 1.0, "solver": "osqp"},
     "paper": {"horizon": 10, "q": 1.0, "r": 0.25, "rate": 0.0, "terminal_weight": 1.0, "solver": "osqp"},
 }
 
@@ -41,6 +57,7 @@ class KoopmanMpcController(Controller):
         self.mpc = CondensedMpc(LiftedLinearModel.of(model), weights, solver=solver)
         self.history = ControllerHistory(model)
         self._events: list[tuple[str, str]] = []
+        self._stage_ms: dict[str, list[float]] = {"lift": [], "condense": [], "solve": []}
         self.reset()
 
     def reset(self) -> None:
@@ -52,10 +69,17 @@ class KoopmanMpcController(Controller):
         N = self.mpc.horizon
         if observation.reference_deg.size < N + 1:
             raise PluginError(f"kmpc: horizon {N} needs {N + 1} reference samples, got {observation.reference_deg.size}")
+        t0 = time.perf_counter()
         self.history.update(observation.angle_deg, observation.previous_duty, observation.emg)
         z0 = self.history.lifted_state()
+        t1 = time.perf_counter()
         reference = observation.reference_deg[1 : N + 1] / ANGLE_SCALE_DEG
         solution = self.mpc.solve(z0, reference, self.history.emg_preview(N), observation.previous_duty)
+        t2 = time.perf_counter()
+        stages = self._stage_ms
+        stages["lift"].append((t1 - t0) * 1000.0)
+        stages["solve"].append(solution.qp.solve_ms)
+        stages["condense"].append((t2 - t1) * 1000.0 - solution.qp.solve_ms)  # the linear term, previews
         if solution.qp.ok:
             self._failures = 0
             self._plan = solution.duties
@@ -66,6 +90,10 @@ class KoopmanMpcController(Controller):
         self._plan = np.append(self._plan[1:], self._plan[-1])
         self._events.append(("solver-fallback", f"QP solve failed ({solution.qp.status}); using the previous plan"))
         return float(self._plan[0])
+
+    def stage_timings(self) -> dict[str, np.ndarray]:
+        """Per-tick compute time in ms of each stage (lifting, condensing, solving), for ``kneeclinic bench``."""
+        return {stage: np.array(values) for stage, values in self._stage_ms.items()}
 
     def drain_events(self) -> list[tuple[str, str]]:
         events, self._events = self._events, []
@@ -86,8 +114,8 @@ class KoopmanMpcController(Controller):
 
 
 def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcController:
-    """Koopman MPC on a personalized model (preset 'paper'; every weight settable)."""
-    preset_name = options.str("preset", "paper")
+    """Koopman MPC on a personalized model (preset 'default' or 'paper'; every weight settable)."""
+    preset_name = options.str("preset", DEFAULT_PRESET)
     if preset_name not in PRESETS:
         raise PluginError(f"kmpc: unknown preset '{preset_name}' (available: {', '.join(PRESETS)})")
     base = PRESETS[preset_name]

@@ -47,15 +47,43 @@ def run(args: list[str], capsys) -> tuple[int, dict]:
 
 def test_kmpc_runs_a_session_on_the_simulated_leg_with_its_model(model_file: Path, tmp_path: Path, capsys) -> None:
     code, record = run(["run", "--participant", "P4", "--controller", "kmpc", "--model", str(model_file),
-                        "--duration", "10", "--json", "--data-dir", str(tmp_path / "d")], capsys)
+                        "--option", "preset=paper", "--duration", "10", "--json", "--data-dir", str(tmp_path / "d")],
+                       capsys)
     assert code == 0 and record["safety_events"] == 0 and record["model"] == "personalized"
     assert record["tick_ms_p99"] > 0
     with SessionFile.open(record["file"]) as session:
         meta = session.metadata
-        assert meta["controller"]["settings"]["horizon"] == 10 and meta["controller"]["settings"]["r"] == 0.25
+        settings = meta["controller"]["settings"]
+        assert settings["preset"] == "paper" and settings["horizon"] == 10 and settings["r"] == 0.25
         assert meta["model"]["identity"] and meta["model"]["file"] == str(model_file)
         duty = session.control["duty_applied"]
         assert np.abs(duty).max() > 0.05  # it really drives the actuator
+
+
+def test_kmpc_default_preset_is_the_measured_one(model_file: Path, tmp_path: Path, capsys) -> None:
+    """Without --option preset the controller runs the default chosen in docs/kmpc.md (horizon 50, r = 0.01)."""
+    from kneeclinic_plugins.kmpc import DEFAULT_PRESET, PRESETS
+
+    assert DEFAULT_PRESET == "default" and PRESETS["paper"]["horizon"] == 10 and PRESETS["paper"]["r"] == 0.25
+    code, record = run(["run", "--participant", "P4", "--controller", "kmpc", "--model", str(model_file),
+                        "--duration", "5", "--json", "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 0 and record["safety_events"] == 0
+    with SessionFile.open(record["file"]) as session:
+        settings = session.metadata["controller"]["settings"]
+        assert settings["preset"] == "default"
+        assert (settings["horizon"], settings["q"], settings["r"], settings["rate"], settings["terminal_weight"]) == (
+            50, 1.0, 0.01, 0.0, 1.0)
+        assert settings["solver"] == "osqp"
+
+
+def test_kmpc_options_override_the_preset(model_file: Path, tmp_path: Path, capsys) -> None:
+    code, record = run(["run", "--participant", "P4", "--controller", "kmpc", "--model", str(model_file),
+                        "--option", "preset=paper", "--option", "horizon=20", "--option", "solver=daqp",
+                        "--duration", "2", "--json", "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 0
+    with SessionFile.open(record["file"]) as session:
+        settings = session.metadata["controller"]["settings"]
+        assert (settings["preset"], settings["horizon"], settings["r"], settings["solver"]) == ("paper", 20, 0.25, "daqp")
 
 
 def test_another_participants_model_is_non_personalized(model_file: Path, tmp_path: Path, capsys) -> None:
