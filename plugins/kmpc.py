@@ -51,10 +51,19 @@ PRESETS: dict[str, dict[str, Any]] = {
 class KoopmanMpcController(Controller):
     """Condensed KMPC with warm-started OSQP or DAQP."""
 
-    def __init__(self, model: Any, weights: MpcWeights, solver: str, preset: str) -> None:
+    def __init__(
+        self,
+        model: Any,
+        weights: MpcWeights,
+        solver: str,
+        preset: str,
+        safe_range_deg: tuple[float, float] | None = None,
+    ) -> None:
         self.model = model
         self.preset = preset
-        self.mpc = CondensedMpc(LiftedLinearModel.of(model), weights, solver=solver)
+        self.safe_range_deg = safe_range_deg
+        bounds = None if safe_range_deg is None else (safe_range_deg[0] / ANGLE_SCALE_DEG, safe_range_deg[1] / ANGLE_SCALE_DEG)
+        self.mpc = CondensedMpc(LiftedLinearModel.of(model), weights, solver=solver, output_bounds=bounds)
         self.history = ControllerHistory(model)
         self._events: list[tuple[str, str]] = []
         self._stage_ms: dict[str, list[float]] = {"lift": [], "condense": [], "solve": []}
@@ -110,6 +119,8 @@ class KoopmanMpcController(Controller):
             "terminal_weight": w.terminal_weight,
             "du_max": w.du_max if w.du_max is not None else "none",
             "solver": self.mpc.solver_name,
+            "soft_range_deg": list(self.safe_range_deg) if self.safe_range_deg is not None else "off",
+            "soft_weight": w.soft_weight,
         }
 
 
@@ -127,13 +138,16 @@ def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcControl
         rate=options.float("rate", base["rate"]),
         terminal_weight=options.float("terminal_weight", base["terminal_weight"]),
         du_max=du_max if du_max > 0 else None,
+        soft_weight=options.float("soft_weight", MpcWeights.soft_weight),
     )
     solver = options.str("solver", base["solver"])
+    # Off by default: the measured default preset was chosen without it.
+    safe_range = context.safe_range_deg if options.bool("soft_range", False) else None
     model = context.require_model("kmpc")
     if weights.horizon > context.preview_steps:
         raise PluginError(f"kmpc: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
     try:
-        return KoopmanMpcController(model, weights, solver, preset_name)
+        return KoopmanMpcController(model, weights, solver, preset_name, safe_range)
     except ValueError as exc:
         raise PluginError(f"kmpc: {exc}") from None
 

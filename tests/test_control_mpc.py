@@ -112,3 +112,39 @@ def test_bad_model_shapes_are_refused() -> None:
         LiftedLinearModel(A=np.eye(3), B1=np.ones(2), B2=np.ones((3, 2)), C=np.ones(3))
     with pytest.raises(ModelShapeError, match="non-finite"):
         LiftedLinearModel(A=np.full((2, 2), np.nan), B1=np.ones(2), B2=np.ones((2, 1)), C=np.ones(2))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_soft_output_bounds_keep_the_prediction_inside_the_safe_range(solver: str) -> None:
+    """A reference beyond the safe range: the bounded MPC stops at the bound instead of following it."""
+    a = np.exp(-0.02 / 0.3)
+    model = LiftedLinearModel(A=np.array([[a]]), B1=np.array([(1 - a) * 3.0]), B2=np.zeros((1, 1)), C=np.array([1.0]))
+    weights = MpcWeights(horizon=20, q=1.0, r=0.01)
+    reference = np.full(20, 2.0)  # the knee asked to go beyond the upper bound 1.0
+    free = CondensedMpc(model, weights, solver=solver).solve(np.zeros(1), reference, np.zeros((20, 1)), 0.0)
+    bounded = CondensedMpc(model, weights, solver=solver, output_bounds=(-1.0, 1.0)).solve(
+        np.zeros(1), reference, np.zeros((20, 1)), 0.0
+    )
+    assert free.qp.ok and bounded.qp.ok
+    assert free.predicted_outputs.max() > 1.2
+    assert bounded.predicted_outputs.max() <= 1.0 + 1e-3
+    assert np.all(np.abs(bounded.duties) <= 1.0)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_soft_bounds_change_nothing_when_the_plan_stays_inside(solver: str) -> None:
+    model = random_model(5)
+    weights = MpcWeights(horizon=10, q=1.0, r=0.1)
+    z0, R, W, u_prev = problem(5, 10)
+    free = CondensedMpc(model, weights, solver=solver).solve(z0, R, W, u_prev)
+    bounded = CondensedMpc(model, weights, solver=solver, output_bounds=(-1e3, 1e3)).solve(z0, R, W, u_prev)
+    np.testing.assert_allclose(bounded.duties, free.duties, atol=1e-6)
+
+
+def test_soft_bounds_stay_feasible_from_a_state_already_outside() -> None:
+    model = random_model(7)
+    mpc = CondensedMpc(model, MpcWeights(horizon=10, du_max=0.1), solver="daqp", output_bounds=(-0.01, 0.01))
+    z0, R, W, u_prev = problem(7, 10)
+    solution = mpc.solve(z0 * 50, R, W, u_prev)  # far outside: hard bounds would be infeasible
+    assert solution.qp.ok
+    assert np.all(np.abs(np.diff(np.concatenate([[u_prev], solution.duties]))) <= 0.1 + 1e-6)

@@ -151,3 +151,13 @@ def test_klqr_runs_a_session_and_records_its_gain(model_file: Path, tmp_path: Pa
 def test_klqr_without_a_model_is_refused_clearly(tmp_path: Path, capsys) -> None:
     assert main(["run", "--participant", "P4", "--controller", "klqr", "--data-dir", str(tmp_path / "d")]) == 2
     assert "needs a Koopman model" in capsys.readouterr().err
+
+
+def test_kmpc_soft_safe_range_option_uses_the_participants_range(model_file: Path, tmp_path: Path, capsys) -> None:
+    code, record = run(["run", "--participant", "P4", "--controller", "kmpc", "--model", str(model_file),
+                        "--option", "soft_range=true", "--option", "solver=daqp", "--safe-range", "84-135",
+                        "--duration", "3", "--json", "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 0 and record["safety_events"] == 0
+    with SessionFile.open(record["file"]) as session:
+        settings = session.metadata["controller"]["settings"]
+        assert settings["soft_range_deg"] == [84.0, 135.0] and settings["soft_weight"] == 1000.0

@@ -3,6 +3,10 @@
     minimise  sum_t q_t (y_t - r_t)^2 + r u_{t-1}^2 + rho (u_{t-1} - u_{t-2})^2,  t = 1..N
     subject to  -1 <= u <= 1,  and optionally |u_t - u_{t-1}| <= du_max
 
+Optionally, a soft constraint keeps the predicted output inside bounds (the
+participant's safe range): lo - s_t <= y_t <= hi + s_t with slacks s_t >= 0 that cost
+``soft_weight * (s_t^2 + s_t)``, so the QP stays feasible whatever the state.
+
 over the lifted model's predictions Y = Sx z0 + Su U + Sw W (see condensed.py), with
 q_t = q except the last step, q_N = q * terminal_weight. The Hessian and the
 constraint matrix depend only on the model, horizon and weights: built once. Each
@@ -33,6 +37,8 @@ class MpcWeights:
     rate: float = 0.0
     terminal_weight: float = 1.0
     du_max: float | None = None
+    soft_weight: float = 1000.0
+    """Cost of leaving the output bounds, when they are given (per unit of scaled angle)."""
 
     def validate(self) -> None:
         if self.horizon < 1:
@@ -41,6 +47,12 @@ class MpcWeights:
             raise ValueError("weights must satisfy q > 0, r >= 0, rate >= 0, terminal_weight >= 0")
         if self.du_max is not None and not self.du_max > 0:
             raise ValueError(f"du_max must be positive, got {self.du_max}")
+        if not self.soft_weight > 0:
+            raise ValueError(f"soft_weight must be positive, got {self.soft_weight}")
+
+
+UNBOUNDED = 1e30
+"""Both solvers read a bound of this size as infinite."""
 
 
 @dataclass(frozen=True)
@@ -54,10 +66,20 @@ class MpcSolution:
 class CondensedMpc:
     """The KMPC's numerical core, independent of how the lifted state is obtained."""
 
-    def __init__(self, model: LiftedLinearModel, weights: MpcWeights, *, solver: str = "osqp") -> None:
+    def __init__(
+        self,
+        model: LiftedLinearModel,
+        weights: MpcWeights,
+        *,
+        solver: str = "osqp",
+        output_bounds: tuple[float, float] | None = None,
+    ) -> None:
         weights.validate()
+        if output_bounds is not None and not output_bounds[0] < output_bounds[1]:
+            raise ValueError(f"output bounds {output_bounds} must satisfy lower < upper")
         self.model = model
         self.weights = weights
+        self.output_bounds = output_bounds
         N = weights.horizon
         self.condensed: Condensed = condense(model, N)
         Su = self.condensed.Su
@@ -68,18 +90,29 @@ class CondensedMpc:
         D = np.eye(N) - np.eye(N, k=-1)
         self._D = D
         H = 2.0 * (Su.T @ (output_weights[:, None] * Su) + weights.r * np.eye(N) + weights.rate * D.T @ D)
-        self.H = 0.5 * (H + H.T)
+        H = 0.5 * (H + H.T)
         # Linear term f = Fz z0 + Fw vec(W) + Fr R + Fu u_prev, each factor fixed.
         SuW = Su.T * output_weights  # (N, N)
         self._Fz = 2.0 * SuW @ self.condensed.Sx
         self._Fw = 2.0 * SuW @ self.condensed.Sw
         self._Fr = -2.0 * SuW
         self._Fu = -2.0 * weights.rate * D.T[:, 0]
-        self._G = D if weights.du_max is not None else None
+        # Decision variables: the N duties, then (with output bounds) N slacks.
+        n_slack = N if output_bounds is not None else 0
+        rows: list[Array] = []
+        if n_slack:
+            I = np.eye(N)
+            rows += [np.hstack([Su, -I]), np.hstack([Su, I])]  # y - s <= hi and y + s >= lo
+            H = np.block([[H, np.zeros((N, N))], [np.zeros((N, N)), 2.0 * weights.soft_weight * I]])
+        if weights.du_max is not None:
+            rows.append(np.hstack([D, np.zeros((N, n_slack))]))
+        self.H = H
+        self._n_slack = n_slack
+        self._G = np.vstack(rows) if rows else None
         self.solver_name = solver
         self.solver: BoxQpSolver = make_solver(solver, self.H, self._G)
-        self._lb = -np.ones(N)
-        self._ub = np.ones(N)
+        self._lb = np.concatenate([-np.ones(N), np.zeros(n_slack)])
+        self._ub = np.concatenate([np.ones(N), np.full(n_slack, UNBOUNDED)])
 
     @property
     def horizon(self) -> int:
@@ -98,17 +131,28 @@ class CondensedMpc:
         return float(np.sum(self._Wy * (y - reference) ** 2) + w.r * duties @ duties + w.rate * du @ du)
 
     def solve(self, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> MpcSolution:
+        N = self.horizon
         f = self.linear_term(z0, reference, disturbances, previous_duty)
-        gl = gu = None
-        if self._G is not None:
-            assert self.weights.du_max is not None
+        lower: list[Array] = []
+        upper: list[Array] = []
+        if self._n_slack:
+            assert self.output_bounds is not None
+            lo, hi = self.output_bounds
+            free = self.condensed.Sx @ z0 + self.condensed.Sw @ np.ravel(disturbances)  # outputs with U = 0
+            f = np.concatenate([f, np.full(N, self.weights.soft_weight)])
+            lower += [np.full(N, -UNBOUNDED), lo - free]
+            upper += [hi - free, np.full(N, UNBOUNDED)]
+        if self.weights.du_max is not None:
             du = self.weights.du_max
-            gl = np.full(self.horizon, -du)
-            gu = np.full(self.horizon, du)
-            gl[0] += previous_duty  # row 0 of D U is u_0 alone: bound it around u_{-1}
-            gu[0] += previous_duty
+            rate_lo, rate_hi = np.full(N, -du), np.full(N, du)
+            rate_lo[0] += previous_duty  # row 0 of D U is u_0 alone: bound it around u_{-1}
+            rate_hi[0] += previous_duty
+            lower.append(rate_lo)
+            upper.append(rate_hi)
+        gl = np.concatenate(lower) if lower else None
+        gu = np.concatenate(upper) if upper else None
         qp = self.solver.solve(f, self._lb, self._ub, gl, gu)
-        duties = np.clip(qp.x, -1.0, 1.0)
+        duties = np.clip(qp.x[:N], -1.0, 1.0)
         return MpcSolution(
             duty=float(duties[0]),
             duties=duties,
