@@ -148,3 +148,17 @@ def test_soft_bounds_stay_feasible_from_a_state_already_outside() -> None:
     solution = mpc.solve(z0 * 50, R, W, u_prev)  # far outside: hard bounds would be infeasible
     assert solution.qp.ok
     assert np.all(np.abs(np.diff(np.concatenate([[u_prev], solution.duties]))) <= 0.1 + 1e-6)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_solve_over_its_time_limit_is_reported_failed_not_raised(solver: str) -> None:
+    from kneeclinic.control.qp import DaqpSolver, OsqpSolver
+
+    model = random_model(11, d=40)
+    weights = MpcWeights(horizon=50, q=1.0, r=0.01, du_max=0.05)
+    mpc = CondensedMpc(model, weights, solver=solver)
+    cls = OsqpSolver if solver == "osqp" else DaqpSolver
+    mpc.solver = cls(mpc.H, mpc._G, time_limit_s=1e-9)  # no solver finishes in a nanosecond
+    rng = np.random.default_rng(11)
+    result = mpc.solve(rng.standard_normal(40) * 3, rng.standard_normal(50) * 3, rng.random((50, 2)), 0.0)
+    assert not result.qp.ok and np.all(np.abs(result.duties) <= 1.0)

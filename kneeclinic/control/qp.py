@@ -4,8 +4,8 @@
 
 H and G are fixed per model and horizon (set up once); only f and the bounds change
 each tick. Both solvers take the same problem and return the same :class:`QpResult`.
-A failed or inaccurate solve is reported (``ok`` False), never raised: the controller
-falls back to a safe command and records why.
+A failed, inaccurate or timed-out solve (over 10 ms of the 20 ms tick) is reported
+(``ok`` False), never raised: the controller falls back to a safe command and records why.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from kneeclinic.native_output import silenced_stdout
 Array = NDArray[np.float64]
 SolverName = Literal["osqp", "daqp"]
 SOLVERS: tuple[SolverName, ...] = ("osqp", "daqp")
+TIME_LIMIT_S = 0.010
+"""A solve that runs longer is abandoned and reported as failed (the controller then falls back)."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +53,10 @@ class OsqpSolver:
 
     name = "osqp"
 
-    def __init__(self, H: Array, G: Array | None = None, *, eps: float = 1e-8, max_iter: int = 10000) -> None:
+    def __init__(
+        self, H: Array, G: Array | None = None, *, eps: float = 1e-8, max_iter: int = 10000,
+        time_limit_s: float = TIME_LIMIT_S,
+    ) -> None:
         import osqp
 
         n = H.shape[0]
@@ -72,6 +77,7 @@ class OsqpSolver:
             polishing=True,
             warm_starting=True,
             max_iter=max_iter,
+            time_limit=time_limit_s,
         )
 
     def solve(self, f: Array, lb: Array, ub: Array, gl: Array | None = None, gu: Array | None = None) -> QpResult:
@@ -94,7 +100,8 @@ class DaqpSolver:
 
     name = "daqp"
 
-    def __init__(self, H: Array, G: Array | None = None) -> None:
+    def __init__(self, H: Array, G: Array | None = None, *, time_limit_s: float = TIME_LIMIT_S) -> None:
+        self.time_limit_s = time_limit_s
         self.H = np.ascontiguousarray(H, dtype=float)
         self.n = H.shape[0]
         self.G = np.ascontiguousarray(G if G is not None else np.zeros((0, self.n)), dtype=float)
@@ -108,7 +115,7 @@ class DaqpSolver:
         start = time.perf_counter()
         x, _, exitflag, info = daqp.solve(
             self.H, np.ascontiguousarray(f, dtype=float), self.G, np.ascontiguousarray(upper, dtype=float),
-            np.ascontiguousarray(lower, dtype=float), self.sense,
+            np.ascontiguousarray(lower, dtype=float), self.sense, time_limit=self.time_limit_s,
         )
         elapsed = (time.perf_counter() - start) * 1000.0
         x = np.asarray(x, dtype=float)
