@@ -1,56 +1,65 @@
-"""Koopman LQR: the paper's named alternative to KMPC, on the same personalized model.
+"""Koopman preview LQR: the paper's named alternative to KMPC, on the same personalized model.
 
-u = u* - K (z - z*), where K solves the Riccati equation of the lifted model and
-(z*, u*) holds the angle at the next reference sample under the current (delayed)
-EMG input; see ``kneeclinic/control/lqr.py``. Unconstrained, then clipped to [-1, 1].
+The KMPC's tracking cost minimised without the duty bound, in receding horizon: a fixed
+linear law in the lifted state, the reference and EMG previews and the last duty,
+clipped to [-1, 1] (``kneeclinic/control/lqr.py``). No solver, a few microseconds a
+tick. Weights default to the KMPC's measured ``default`` preset; all are options.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from kneeclinic import hookimpl
 from kneeclinic.api import Controller, ControllerContext, Observation, Options, PluginError
 from kneeclinic.control.condensed import LiftedLinearModel
 from kneeclinic.control.history import ControllerHistory
-from kneeclinic.control.lqr import LiftedLqr, LqrWeights
+from kneeclinic.control.lqr import PreviewLqr
+from kneeclinic.control.mpc import MpcWeights
 from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
+
+DEFAULTS: dict[str, float] = {"horizon": 50, "q": 1.0, "r": 0.01, "rate": 0.0, "terminal_weight": 1.0}
 
 
 class KoopmanLqrController(Controller):
-    """Tracking LQR on the lifted state."""
+    """Receding-horizon LQ tracking on the lifted state."""
 
-    def __init__(self, model: Any, weights: LqrWeights) -> None:
-        self.lqr = LiftedLqr(LiftedLinearModel.of(model), weights)
+    def __init__(self, model: Any, weights: MpcWeights) -> None:
+        self.lqr = PreviewLqr(LiftedLinearModel.of(model), weights)
         self.history = ControllerHistory(model)
 
     def reset(self) -> None:
         self.history.reset()
 
     def compute(self, observation: Observation) -> float:
+        N = self.lqr.horizon
         self.history.update(observation.angle_deg, observation.previous_duty, observation.emg)
-        z = self.history.lifted_state()
-        disturbance = self.history.emg_preview(1)[0]
-        return self.lqr.duty(z, float(observation.reference_deg[1]) / ANGLE_SCALE_DEG, disturbance)
+        reference = observation.reference_deg[1 : N + 1] / ANGLE_SCALE_DEG
+        return self.lqr.duty(self.history.lifted_state(), reference, self.history.emg_preview(N), observation.previous_duty)
 
     def describe(self) -> dict[str, Any]:
         w = self.lqr.weights
-        return {"q": w.q, "r": w.r, "regularisation": w.regularisation, "gain_norm": float(np.linalg.norm(self.lqr.K))}
+        return {"horizon": w.horizon, "q": w.q, "r": w.r, "rate": w.rate, "terminal_weight": w.terminal_weight}
 
 
 def make_klqr(options: Options, context: ControllerContext) -> KoopmanLqrController:
-    """Tracking LQR on the participant's Koopman model."""
-    weights = LqrWeights(q=options.float("q", 1.0), r=options.float("r", 0.25),
-                         regularisation=options.float("regularisation", 1e-6))
+    """Preview LQR on the participant's Koopman model."""
+    weights = MpcWeights(
+        horizon=options.int("horizon", int(DEFAULTS["horizon"])),
+        q=options.float("q", DEFAULTS["q"]),
+        r=options.float("r", DEFAULTS["r"]),
+        rate=options.float("rate", DEFAULTS["rate"]),
+        terminal_weight=options.float("terminal_weight", DEFAULTS["terminal_weight"]),
+    )
     model = context.require_model("klqr")
+    if weights.horizon > context.preview_steps:
+        raise PluginError(f"klqr: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
     try:
         return KoopmanLqrController(model, weights)
-    except (ValueError, np.linalg.LinAlgError) as exc:
-        raise PluginError(f"klqr: cannot design the LQR for this model: {exc}") from None
+    except ValueError as exc:
+        raise PluginError(f"klqr: {exc}") from None
 
 
 @hookimpl
 def register_controllers(register):  # type: ignore[no-untyped-def]
-    register("klqr", make_klqr, "Tracking LQR on the participant's Koopman model (--model FILE)")
+    register("klqr", make_klqr, "Preview LQR on the participant's Koopman model (--model FILE)")

@@ -145,7 +145,7 @@ def test_klqr_runs_a_session_and_records_its_gain(model_file: Path, tmp_path: Pa
     assert code == 0 and record["controller"] == "klqr"
     with SessionFile.open(record["file"]) as session:
         settings = session.metadata["controller"]["settings"]
-        assert settings["r"] == 1.0 and settings["gain_norm"] > 0
+        assert settings["r"] == 1.0 and settings["horizon"] == 50
 
 
 def test_klqr_without_a_model_is_refused_clearly(tmp_path: Path, capsys) -> None:

@@ -1,65 +1,51 @@
-"""LQR on the lifted model, with reference tracking through a steady-state target.
+"""Preview LQR on the lifted model: the paper's named alternative to KMPC, without a solver.
 
-The paper names LQR as the alternative to KMPC. Here:
-- the gain K comes from the discrete algebraic Riccati equation for the lifted model,
-  with state weight q C'C (plus a small regularisation, since only the angle is
-  penalised) and input weight r;
-- to track a reference r with the EMG disturbance w held, the target (z*, u*) solves
-  (A - I) z* + B1 u* + B2 w = 0 and C z* = r (least squares where singular), which is
-  linear in (w, r) and so precomputed;
-- u = u* - K (z - z*), clipped to [-1, 1].
-Cheap at run time: two small matrix-vector products.
+Finite-horizon LQ tracking with the reference and EMG previews, applied in receding
+horizon: the same cost as the KMPC (``mpc.TrackingCost``) minimised without the
+|u| <= 1 constraint, whose optimum is U = -H^-1 f. Its first element is a fixed linear
+law in the lifted state, the reference preview, the EMG preview and the last duty,
+
+    u = kz . z0 + kr . R + kw . vec(W) + ku u_prev,
+
+precomputed once, so a tick costs a few dot products; the duty is then clipped to
+[-1, 1]. Over a long horizon the state gain tends to the infinite-horizon Riccati gain
+(tested). Tracking through a steady-state target (z*, u*) instead was tried first and
+fails on trained models: their A has an eigenvalue within 0.002 of 1 (the actuator holds
+pressure, an integrator), so (A - I) is nearly singular and u* is meaningless.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from kneeclinic.control.condensed import LiftedLinearModel
+from kneeclinic.control.mpc import MpcWeights, TrackingCost
 
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class LqrWeights:
-    q: float = 1.0
-    r: float = 0.25
-    regularisation: float = 1e-6
+class PreviewLqr:
+    """Receding-horizon LQ tracking: the unconstrained optimum's first duty, clipped."""
 
-
-class LiftedLqr:
-    """Tracking LQR on a lifted linear model."""
-
-    def __init__(self, model: LiftedLinearModel, weights: LqrWeights = LqrWeights()) -> None:
-        if not (weights.q > 0 and weights.r > 0 and weights.regularisation >= 0):
-            raise ValueError("LQR weights must satisfy q > 0, r > 0, regularisation >= 0")
+    def __init__(self, model: LiftedLinearModel, weights: MpcWeights) -> None:
+        if weights.r <= 0 and weights.rate <= 0:
+            raise ValueError("the preview LQR needs r > 0 or rate > 0 to be well posed")
         self.model = model
         self.weights = weights
-        A, B1, C = model.A, model.B1, model.C
-        d = model.state_dim
-        Q = weights.q * np.outer(C, C) + weights.regularisation * np.eye(d)
-        B = B1[:, None]
-        P = scipy.linalg.solve_discrete_are(A, B, Q, np.array([[weights.r]]))
-        self.P = P
-        self.K = np.linalg.solve(weights.r + B.T @ P @ B, B.T @ P @ A).ravel()
-        # Steady-state target: M [z*; u*] = [-B2 w; r], M = [[A - I, B1], [C, 0]].
-        M = np.zeros((d + 1, d + 1))
-        M[:d, :d] = A - np.eye(d)
-        M[:d, d] = B1
-        M[d, :d] = C
-        Minv = np.linalg.pinv(M)
-        self._target_from_w = Minv[:, :d] @ (-model.B2)  # (d+1, m)
-        self._target_from_r = Minv[:, d]  # (d+1,)
+        cost = TrackingCost.build(model, weights)
+        first_row = -np.linalg.solve(cost.H, np.eye(weights.horizon)[:, 0])  # -(H^-1)[0, :], H symmetric
+        self.kz = first_row @ cost.Fz
+        self.kw = first_row @ cost.Fw
+        self.kr = first_row @ cost.Fr
+        self.ku = float(first_row @ cost.Fu)
 
-    def target(self, reference: float, disturbance: Array) -> tuple[Array, float]:
-        """The lifted state and duty that hold the output at ``reference`` under ``disturbance``."""
-        target = self._target_from_w @ disturbance + self._target_from_r * reference
-        return target[:-1], float(target[-1])
+    @property
+    def horizon(self) -> int:
+        return self.weights.horizon
 
-    def duty(self, z: Array, reference: float, disturbance: Array) -> float:
-        z_target, u_target = self.target(reference, disturbance)
-        return float(np.clip(u_target - self.K @ (z - z_target), -1.0, 1.0))
+    def unclipped_duty(self, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> float:
+        return float(self.kz @ z0 + self.kw @ np.ravel(disturbances) + self.kr @ reference + self.ku * previous_duty)
+
+    def duty(self, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> float:
+        return float(np.clip(self.unclipped_duty(z0, reference, disturbances, previous_duty), -1.0, 1.0))

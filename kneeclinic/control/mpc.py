@@ -63,6 +63,50 @@ class MpcSolution:
     qp: QpResult
 
 
+@dataclass(frozen=True)
+class TrackingCost:
+    """The tracking cost over the horizon as 0.5 U'HU + f'U, with f = Fz z0 + Fw vec(W) + Fr R + Fu u_prev.
+
+    Built once per model and weights; shared by the constrained KMPC and the
+    unconstrained preview LQR, whose law is the first row of -H^-1 f.
+    """
+
+    condensed: Condensed
+    H: Array
+    Fz: Array
+    Fw: Array
+    Fr: Array
+    Fu: Array
+    output_weights: Array
+    D: Array
+
+    @classmethod
+    def build(cls, model: LiftedLinearModel, weights: MpcWeights) -> TrackingCost:
+        weights.validate()
+        N = weights.horizon
+        condensed = condense(model, N)
+        Su = condensed.Su
+        output_weights = np.full(N, weights.q)
+        output_weights[-1] *= weights.terminal_weight
+        # Differences: (D U)_t = u_t - u_{t-1} for t >= 1 and u_0 for t = 0 (u_{-1} enters the linear term).
+        D = np.eye(N) - np.eye(N, k=-1)
+        H = 2.0 * (Su.T @ (output_weights[:, None] * Su) + weights.r * np.eye(N) + weights.rate * D.T @ D)
+        SuW = Su.T * output_weights  # (N, N)
+        return cls(
+            condensed=condensed,
+            H=0.5 * (H + H.T),
+            Fz=2.0 * SuW @ condensed.Sx,
+            Fw=2.0 * SuW @ condensed.Sw,
+            Fr=-2.0 * SuW,
+            Fu=-2.0 * weights.rate * D.T[:, 0],
+            output_weights=output_weights,
+            D=D,
+        )
+
+    def linear_term(self, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> Array:
+        return self.Fz @ z0 + self.Fw @ np.ravel(disturbances) + self.Fr @ reference + self.Fu * previous_duty
+
+
 class CondensedMpc:
     """The KMPC's numerical core, independent of how the lifted state is obtained."""
 
@@ -74,29 +118,18 @@ class CondensedMpc:
         solver: str = "osqp",
         output_bounds: tuple[float, float] | None = None,
     ) -> None:
-        weights.validate()
         if output_bounds is not None and not output_bounds[0] < output_bounds[1]:
             raise ValueError(f"output bounds {output_bounds} must satisfy lower < upper")
         self.model = model
         self.weights = weights
         self.output_bounds = output_bounds
+        self.cost_terms = TrackingCost.build(model, weights)
+        self.condensed = self.cost_terms.condensed
+        self._Wy = self.cost_terms.output_weights
+        self._D = D = self.cost_terms.D
         N = weights.horizon
-        self.condensed: Condensed = condense(model, N)
         Su = self.condensed.Su
-        output_weights = np.full(N, weights.q)
-        output_weights[-1] *= weights.terminal_weight
-        self._Wy = output_weights
-        # Differences: (D U)_t = u_t - u_{t-1} for t >= 1 and u_0 for t = 0 (u_{-1} enters the linear term).
-        D = np.eye(N) - np.eye(N, k=-1)
-        self._D = D
-        H = 2.0 * (Su.T @ (output_weights[:, None] * Su) + weights.r * np.eye(N) + weights.rate * D.T @ D)
-        H = 0.5 * (H + H.T)
-        # Linear term f = Fz z0 + Fw vec(W) + Fr R + Fu u_prev, each factor fixed.
-        SuW = Su.T * output_weights  # (N, N)
-        self._Fz = 2.0 * SuW @ self.condensed.Sx
-        self._Fw = 2.0 * SuW @ self.condensed.Sw
-        self._Fr = -2.0 * SuW
-        self._Fu = -2.0 * weights.rate * D.T[:, 0]
+        H = self.cost_terms.H
         # Decision variables: the N duties, then (with output bounds) N slacks.
         n_slack = N if output_bounds is not None else 0
         rows: list[Array] = []
@@ -120,7 +153,7 @@ class CondensedMpc:
 
     def linear_term(self, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> Array:
         """The QP's f for this tick (reference and disturbances in model units, N rows each)."""
-        return self._Fz @ z0 + self._Fw @ np.ravel(disturbances) + self._Fr @ reference + self._Fu * previous_duty
+        return self.cost_terms.linear_term(z0, reference, disturbances, previous_duty)
 
     def cost(self, duties: Array, z0: Array, reference: Array, disturbances: Array, previous_duty: float) -> float:
         """The MPC objective for given duties (for tests and diagnostics)."""
