@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -132,7 +133,8 @@ class SessionRunner:
         self._thread: threading.Thread | None = None
         self._done = threading.Event()
         self.result: SessionResult | None = None
-        self.messages: list[str] = []
+        self.messages: deque[str] = deque(maxlen=100)
+        """What the loop tells the user (a refused re-arm, say); appended by the loop, read by the UI."""
 
     # ---------------------------------------------------------------- user actions
 

@@ -44,8 +44,15 @@ async def test_demo_session_estop_rearm_and_stop(data_dir: Path, registry) -> No
         assert screen.live.snapshot().state is SafetyState.SAFE  # no automatic resume
         await pilot.pause()
         assert "SAFE STATE" in str(screen.query_one("#status").render())
-        await pilot.press("r")
-        await wait_for(lambda: screen.live.snapshot().state is SafetyState.ARMED)
+        # Re-arming is refused while a fault persists (the vented leg may still swing below the
+        # safe range); the screen says why, and the clinician presses again, as here.
+        for _ in range(40):
+            await pilot.press("r")
+            await asyncio.sleep(0.25)
+            if screen.live.snapshot().state is SafetyState.ARMED:
+                break
+            assert "re-arm" in screen.message
+        assert screen.live.snapshot().state is SafetyState.ARMED
         await pilot.press("s")
         await wait_for(lambda: screen.file_closed.is_set())
         assert [e.kind for e in screen.live.snapshot().events] == ["estop", "rearmed"]

@@ -142,6 +142,7 @@ class SessionScreen(Screen[None]):
             runner.stop()
 
     def refresh_view(self) -> None:
+        self._show_runner_messages()
         snap = self.live.snapshot()
         state = "[b red]SAFE STATE[/b red]" if snap.state is SafetyState.SAFE else "[b green]armed[/b green]"
         angle = f"{snap.angle_deg[-1]:6.1f}" if snap.ticks else "   -  "
@@ -165,6 +166,15 @@ class SessionScreen(Screen[None]):
         if self.runner is not None:
             self.runner.request_rearm()
             self.message = "re-arm requested"
+
+    def _show_runner_messages(self) -> None:
+        """Show what the loop said since the last redraw (a refused re-arm, say)."""
+        runner = self.runner
+        latest = None
+        while runner is not None and runner.messages:
+            latest = runner.messages.popleft()
+        if latest is not None:
+            self.message = f"[b yellow]{latest} (press r again when it is clear)[/b yellow]"
 
     def action_stop(self) -> None:
         if self.runner is not None:
