@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from kneeclinic.native_output import silenced_stdout
+from kneeclinic.quiet_stdout import silenced_stdout
 
 Array = NDArray[np.float64]
 SolverName = Literal["osqp", "daqp"]

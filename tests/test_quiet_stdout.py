@@ -7,7 +7,7 @@ import sys
 import threading
 
 
-from kneeclinic.native_output import silenced_stdout
+from kneeclinic.quiet_stdout import silenced_stdout
 
 SCRIPT = """
 import numpy as np, osqp, scipy.sparse as sp

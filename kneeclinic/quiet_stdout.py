@@ -1,4 +1,4 @@
-"""Keep what solver libraries print off the user's stdout.
+"""Keep what solver libraries print off the user's stdout, thread by thread.
 
 OSQP prints "Polishing not needed ..." through Python's ``sys.stdout`` on solves
 even with ``verbose=False`` (osqp issue 785). Under ``run --json`` that corrupts the
