@@ -395,3 +395,36 @@ def test_a_full_60_s_session_is_written_in_one_second_blocks(tmp_path: Path) -> 
         assert writer.n_flushes >= 3000 // 50
         with SessionFile.open(path) as session:
             assert session.n_ticks == 3000 and session.emg_raw.shape == (120000, 2) and session.completed
+
+
+def test_fsync_runs_off_the_writing_thread_and_once_more_at_close(tmp_path: Path, monkeypatch) -> None:
+    """The loop's thread only asks for an fsync; the background thread performs it."""
+    import os
+    import threading
+
+    from kneeclinic.store import session_file
+
+    calls: list[str] = []
+    real_fsync = os.fsync
+
+    def recording_fsync(fd: int) -> None:
+        calls.append(threading.current_thread().name)
+        real_fsync(fd)
+
+    monkeypatch.setattr(session_file.os, "fsync", recording_fsync)
+    monkeypatch.setattr("kneeclinic.store.background_sync.os.fsync", recording_fsync)
+    now = [0.0]
+    writer = SessionWriter.create(tmp_path / "sync.h5", METADATA, flush_every_ticks=10**6, flush_interval_s=0.5,
+                                  fsync_interval_s=1.0, clock=lambda: now[0])
+    for i in range(5):
+        now[0] = 1.1 * (i + 1)
+        writer.append_control(time_s=i * 0.02, angle_deg=100.0, reference_deg=101.0, duty_command=0.1,
+                              duty_applied=0.1, emg_features=np.zeros(2), safety_state=0)
+    deadline = time.monotonic() + 10
+    while writer._syncer.completed < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    writer.close({"rmse_deg": 1.0})
+    main = threading.current_thread().name
+    assert calls and calls[-1] == main  # the final fsync at close, on the closing thread
+    assert all(name == "kneeclinic-fsync" for name in calls[:-1])
+    assert len(calls) >= 2

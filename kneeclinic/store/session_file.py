@@ -16,7 +16,8 @@ How crash safety is obtained (verified with h5py 3.16 / HDF5 2.0, see
   at least once per ``flush_interval_s`` of wall-clock time, whichever comes first,
   so a fast simulation and a real-time session both lose at most one second. Each
   flush is an ``H5Fflush`` (survives a killed process); an ``fsync`` follows at
-  most once per ``fsync_interval_s`` (survives a power cut) and at close;
+  most once per ``fsync_interval_s`` (survives a power cut), on a background thread
+  so the control loop never waits on the disk, and once more at close;
 - the summary (``completed`` among it) is written only by :meth:`SessionWriter.close`,
   into a dataset created up-front, so a crashed session never claims completion.
 
@@ -41,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 
 import kneeclinic
 from kneeclinic.api import EMG_CHANNELS
+from kneeclinic.store.background_sync import BackgroundFsync
 from kneeclinic.store.ids import DataLayout, validate_participant_id
 from kneeclinic.store.schema import (
     CHUNK_ROWS,
@@ -252,6 +254,9 @@ class SessionWriter:
             self._fd: int | None = int(file.id.get_vfd_handle())
         except Exception:
             self._fd = None
+        self._syncer = (
+            BackgroundFsync(self._fd) if self._fd is not None and fsync_interval_s is not None else None
+        )
 
     # ---------------------------------------------------------------- creation
 
@@ -536,8 +541,10 @@ class SessionWriter:
             self._n_flushes += 1
             if sync is None:
                 sync = self._fsync_interval is not None and now - self._last_fsync >= self._fsync_interval
-            if sync and self._fd is not None:
-                os.fsync(self._fd)
+            if self._syncer is not None and self._syncer.error is not None:
+                raise self._syncer.error
+            if sync and self._syncer is not None:
+                self._syncer.request()  # on its own thread: the control loop never waits on the disk
                 self._last_fsync = now
         except OSError as exc:
             raise SessionWriteError(f"{self.path}: writing the session file failed: {exc}") from exc
@@ -555,6 +562,7 @@ class SessionWriter:
             return
         try:
             self.flush(sync=False)
+            self._stop_syncer()
             if summary is not None:
                 record: dict[str, Any] = {
                     "completed": True,
@@ -574,8 +582,14 @@ class SessionWriter:
         except OSError as exc:
             raise SessionWriteError(f"{self.path}: closing the session file failed: {exc}") from exc
         finally:
+            self._stop_syncer()
             self._closed = True
             self._file.close()
+
+    def _stop_syncer(self) -> None:
+        if self._syncer is not None:
+            self._syncer.stop()
+            self._syncer = None
 
     def __enter__(self) -> SessionWriter:
         return self
