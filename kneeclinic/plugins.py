@@ -16,7 +16,6 @@ from __future__ import annotations
 import importlib.metadata
 import importlib.util
 import sys
-import traceback
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import Any, Literal
 import pluggy
 
 from kneeclinic import hookspecs
+from kneeclinic.errors import describe_exception
 from kneeclinic.api import (
     Controller,
     ControllerContext,
@@ -217,17 +217,11 @@ def _load_file(path: Path) -> ModuleType:
     return module
 
 
-def _describe_exception(exc: BaseException) -> str:
-    last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
-    where = f" (at {last[0].filename}:{last[0].lineno})" if last else ""
-    return f"{type(exc).__name__}: {exc}{where}"
-
-
 def _try(registry: PluginRegistry, source: str, action: Callable[[], None]) -> None:
     try:
         action()
     except Exception as exc:  # a broken plugin is reported, never fatal
-        registry.errors.append(LoadError(source=source, message=_describe_exception(exc)))
+        registry.errors.append(LoadError(source=source, message=describe_exception(exc)))
 
 
 def load_plugins(

@@ -17,7 +17,6 @@ import math
 import threading
 from collections import deque
 import time
-import traceback
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -37,6 +36,7 @@ from kneeclinic.api import (
 from kneeclinic.calibration import Calibration
 from kneeclinic.clock import FastClock, LoopClock
 from kneeclinic.emg import EmgPipeline
+from kneeclinic.errors import describe_exception
 from kneeclinic.live import LiveBuffer
 from kneeclinic.safety import SAFE_COMMAND, SafetyEvent, SafetyState, SafetySupervisor, RearmRefused
 
@@ -81,12 +81,6 @@ class SessionResult:
     @property
     def tick_ms_p99(self) -> float:
         return self.percentile_ms(self.controller_ms, 99)
-
-
-def _describe(exc: BaseException) -> str:
-    frames = traceback.extract_tb(exc.__traceback__)
-    where = f" at {frames[-1].filename}:{frames[-1].lineno}" if frames else ""
-    return f"{type(exc).__name__}: {exc}{where}"
 
 
 class SessionRunner:
@@ -185,7 +179,7 @@ class SessionRunner:
             frame = self.plant.start(PlantContext(mode=self.mode, reference=self.reference, seed=self.seed))
             self.controller.reset()
         except Exception as exc:
-            error = f"the plant failed to start: {_describe(exc)}"
+            error = f"the plant failed to start: {describe_exception(exc)}"
             sup.trip(0.0, "plant-error", error)
             self._record_events(sup.events_since(0))
             self._close_plant()
@@ -232,7 +226,7 @@ class SessionRunner:
                         sup.note(t, str(kind), str(message))
                 except Exception as exc:
                     duty = None
-                    controller_error = _describe(exc)
+                    controller_error = describe_exception(exc)
                 c_ms = (time.perf_counter() - c0) * 1000.0
                 controller_ms[k] = c_ms
             command = sup.command(
@@ -277,7 +271,7 @@ class SessionRunner:
                 status = "faulted"
                 break
             except Exception as exc:
-                error = f"the plant failed: {_describe(exc)}"
+                error = f"the plant failed: {describe_exception(exc)}"
                 sup.trip(t + dt, "plant-error", error)
                 status = "faulted"
                 break
@@ -349,7 +343,7 @@ class SessionRunner:
         try:
             self.plant.close()
         except Exception as exc:
-            self.messages.append(f"closing the plant failed: {_describe(exc)}")
+            self.messages.append(f"closing the plant failed: {describe_exception(exc)}")
 
     def _finish(
         self,
