@@ -16,6 +16,7 @@ from kneeclinic.control.condensed import LiftedLinearModel
 from kneeclinic.control.history import ControllerHistory
 from kneeclinic.control.lqr import PreviewLqr
 from kneeclinic.control.mpc import MpcWeights
+from kneeclinic.control.options import tracking_weights
 from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
 
 DEFAULTS: dict[str, float] = {"horizon": 50, "q": 1.0, "r": 0.01, "rate": 0.0, "terminal_weight": 1.0}
@@ -44,16 +45,8 @@ class KoopmanLqrController(Controller):
 
 def make_klqr(options: Options, context: ControllerContext) -> KoopmanLqrController:
     """Preview LQR on the participant's Koopman model."""
-    weights = MpcWeights(
-        horizon=options.int("horizon", int(DEFAULTS["horizon"])),
-        q=options.float("q", DEFAULTS["q"]),
-        r=options.float("r", DEFAULTS["r"]),
-        rate=options.float("rate", DEFAULTS["rate"]),
-        terminal_weight=options.float("terminal_weight", DEFAULTS["terminal_weight"]),
-    )
+    weights = tracking_weights(options, context, "klqr", DEFAULTS)
     model = context.require_model("klqr")
-    if weights.horizon > context.preview_steps:
-        raise PluginError(f"klqr: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
     try:
         return KoopmanLqrController(model, weights)
     except ValueError as exc:

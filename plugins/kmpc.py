@@ -27,6 +27,7 @@ knee to the safe state.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from kneeclinic.api import Controller, ControllerContext, Observation, Options, 
 from kneeclinic.control.condensed import LiftedLinearModel
 from kneeclinic.control.history import ControllerHistory
 from kneeclinic.control.mpc import CondensedMpc, MpcWeights
+from kneeclinic.control.options import tracking_weights
 from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
 
 MAX_FALLBACK_TICKS = 3
@@ -131,12 +133,8 @@ def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcControl
         raise PluginError(f"kmpc: unknown preset '{preset_name}' (available: {', '.join(PRESETS)})")
     base = PRESETS[preset_name]
     du_max = options.float("du_max", 0.0)
-    weights = MpcWeights(
-        horizon=options.int("horizon", base["horizon"]),
-        q=options.float("q", base["q"]),
-        r=options.float("r", base["r"]),
-        rate=options.float("rate", base["rate"]),
-        terminal_weight=options.float("terminal_weight", base["terminal_weight"]),
+    weights = replace(
+        tracking_weights(options, context, "kmpc", base),
         du_max=du_max if du_max > 0 else None,
         soft_weight=options.float("soft_weight", MpcWeights.soft_weight),
     )
@@ -144,8 +142,6 @@ def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcControl
     # Off by default: the measured default preset was chosen without it.
     safe_range = context.safe_range_deg if options.bool("soft_range", False) else None
     model = context.require_model("kmpc")
-    if weights.horizon > context.preview_steps:
-        raise PluginError(f"kmpc: horizon {weights.horizon} exceeds the reference preview of {context.preview_steps} ticks")
     try:
         return KoopmanMpcController(model, weights, solver, preset_name, safe_range)
     except ValueError as exc:
