@@ -288,6 +288,11 @@ class ControllerContext:
     model: Any | None = None
     """A loaded Koopman model for model-based controllers, or None."""
     preview_steps: int = 50
+    deadline: bool = True
+    """True when the loop runs against real time (a paced clock, or a device that paces
+    it): a controller may then cut work short on the wall clock (a solver time limit).
+    False in a fast simulation, where a session's result must not depend on how busy the
+    computer is; the supervisor still checks the controller's CPU time there."""
 
     def require_model(self, controller: str) -> Any:
         """The model, or a clear error for a model-based controller started without one."""

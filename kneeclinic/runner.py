@@ -218,7 +218,7 @@ class SessionRunner:
                     previous_duty=previous_duty,
                     dt_s=dt,
                 )
-                c0 = time.perf_counter()
+                c0 = self.clock.compute_time()
                 try:
                     duty = float(self.controller.compute(observation))
                     duty_command = duty
@@ -227,7 +227,7 @@ class SessionRunner:
                 except Exception as exc:
                     duty = None
                     controller_error = describe_exception(exc)
-                c_ms = (time.perf_counter() - c0) * 1000.0
+                c_ms = (self.clock.compute_time() - c0) * 1000.0
                 controller_ms[k] = c_ms
             command = sup.command(
                 t,

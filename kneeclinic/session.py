@@ -134,7 +134,9 @@ def prepare_session(config: SessionConfig, registry: PluginRegistry) -> Prepared
             f"safe range {safe_lo:.0f}-{safe_hi:.0f} deg"
         )
     model = load_model(config.model_path) if config.model_path is not None else None
-    context = ControllerContext(safe_range_deg=limits.safe_range_deg, model=model)
+    context = ControllerContext(
+        safe_range_deg=limits.safe_range_deg, model=model, deadline=config.realtime or plant.paced_by_device
+    )
     controller, controller_used = registry.make_controller(
         config.controller, config.controller_options, context, shared=config.options
     )

@@ -37,6 +37,7 @@ from kneeclinic.api import Controller, ControllerContext, Observation, Options, 
 from kneeclinic.control.condensed import LiftedLinearModel
 from kneeclinic.control.history import ControllerHistory
 from kneeclinic.control.mpc import CondensedMpc, MpcWeights
+from kneeclinic.control.qp import TIME_LIMIT_S
 from kneeclinic.control.options import tracking_weights
 from kneeclinic.koopman.dataset import ANGLE_SCALE_DEG
 
@@ -60,12 +61,16 @@ class KoopmanMpcController(Controller):
         solver: str,
         preset: str,
         safe_range_deg: tuple[float, float] | None = None,
+        time_limit_s: float | None = TIME_LIMIT_S,
     ) -> None:
         self.model = model
         self.preset = preset
         self.safe_range_deg = safe_range_deg
+        self.time_limit_s = time_limit_s
         bounds = None if safe_range_deg is None else (safe_range_deg[0] / ANGLE_SCALE_DEG, safe_range_deg[1] / ANGLE_SCALE_DEG)
-        self.mpc = CondensedMpc(LiftedLinearModel.of(model), weights, solver=solver, output_bounds=bounds)
+        self.mpc = CondensedMpc(
+            LiftedLinearModel.of(model), weights, solver=solver, output_bounds=bounds, time_limit_s=time_limit_s
+        )
         self.history = ControllerHistory(model)
         self._events: list[tuple[str, str]] = []
         self._stage_ms: dict[str, list[float]] = {"lift": [], "condense": [], "solve": []}
@@ -123,6 +128,7 @@ class KoopmanMpcController(Controller):
             "solver": self.mpc.solver_name,
             "soft_range_deg": list(self.safe_range_deg) if self.safe_range_deg is not None else "off",
             "soft_weight": w.soft_weight,
+            "solve_time_limit_ms": self.time_limit_s * 1000.0 if self.time_limit_s is not None else "none",
         }
 
 
@@ -143,7 +149,10 @@ def make_kmpc(options: Options, context: ControllerContext) -> KoopmanMpcControl
     safe_range = context.safe_range_deg if options.bool("soft_range", False) else None
     model = context.require_model("kmpc")
     try:
-        return KoopmanMpcController(model, weights, solver, preset_name, safe_range)
+        # a wall-clock limit on the solve only against a real deadline: in a fast
+        # simulation it would make the result depend on the computer's load
+        time_limit = TIME_LIMIT_S if context.deadline else None
+        return KoopmanMpcController(model, weights, solver, preset_name, safe_range, time_limit)
     except ValueError as exc:
         raise PluginError(f"kmpc: {exc}") from None
 

@@ -161,3 +161,31 @@ def test_kmpc_soft_safe_range_option_uses_the_participants_range(model_file: Pat
     with SessionFile.open(record["file"]) as session:
         settings = session.metadata["controller"]["settings"]
         assert settings["soft_range_deg"] == [84.0, 135.0] and settings["soft_weight"] == 1000.0
+
+
+def test_kmpc_limits_its_solve_time_only_against_a_real_deadline(model_file: Path, tmp_path: Path) -> None:
+    from kneeclinic.plugins import load_plugins
+    from kneeclinic.session import SessionConfig, prepare_session
+
+    registry = load_plugins()
+    limits = {}
+    for realtime in (False, True):
+        config = SessionConfig(participant="P4", controller="kmpc", model_path=model_file, realtime=realtime,
+                               data_dir=tmp_path / "d", duration_s=1.0)
+        prepared = prepare_session(config, registry)
+        limits[realtime] = prepared.controller.describe()["solve_time_limit_ms"]
+        prepared.plant.close()
+    assert limits == {False: "none", True: 10.0}
+
+
+def test_a_fast_kmpc_session_is_reproducible_bit_for_bit(model_file: Path, tmp_path: Path, capsys) -> None:
+    columns = []
+    for attempt in range(2):
+        code, record = run(["run", "--participant", "P4", "--controller", "kmpc", "--model", str(model_file),
+                            "--duration", "6", "--seed", "3", "--json", "--data-dir", str(tmp_path / f"d{attempt}")],
+                           capsys)
+        assert code == 0
+        with SessionFile.open(record["file"]) as session:
+            columns.append({k: session.control[k] for k in ("angle_deg", "duty_command", "duty_applied")})
+    for key in columns[0]:
+        assert np.array_equal(columns[0][key], columns[1][key]), key

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -175,3 +176,45 @@ def test_runner_in_its_own_thread_publishes_live_data() -> None:
     snap = live.snapshot()
     assert snap.finished and snap.ticks == 50 and snap.angle_deg.shape == (50,)
     assert snap.running_rmse_deg == pytest.approx(result.rmse_deg)
+
+
+class Slow(Proportional):
+    """Takes ``ms`` at tick ``at``: spinning on the CPU, or sleeping (blocked, no CPU)."""
+
+    def __init__(self, at: int, ms: float, *, spin: bool) -> None:
+        super().__init__()
+        self.at, self.ms, self.spin = at, ms, spin
+
+    def compute(self, observation: Observation) -> float:
+        if observation.tick == self.at:
+            if self.spin:
+                end = time.thread_time() + self.ms / 1000.0
+                while time.thread_time() < end:
+                    pass
+            else:
+                time.sleep(self.ms / 1000.0)
+        return super().compute(observation)
+
+
+def test_a_controller_over_its_cpu_budget_trips_in_a_fast_session() -> None:
+    runner, _, _, rec = make(controller=Slow(at=10, ms=25.0, spin=True), duration=2.0)
+    result = runner.run()
+    assert [e[1] for e in rec.events] == ["deadline-missed"]
+    assert rec.events[0][0] == pytest.approx(10 * 0.02)
+    assert result.controller_ms[10] >= 25.0
+
+
+def test_a_fast_session_times_the_controller_on_cpu_time_so_load_cannot_change_it() -> None:
+    # blocked (as if preempted by another process) for longer than the budget, but using no CPU
+    runner, _, _, rec = make(controller=Slow(at=10, ms=30.0, spin=False), duration=1.0)
+    result = runner.run()
+    assert rec.events == [] and result.status == "completed"
+    assert result.controller_ms[10] < 15.0
+
+
+def test_a_paced_session_times_the_controller_on_the_wall_clock() -> None:
+    from kneeclinic.clock import WallClock
+
+    runner, _, _, rec = make(controller=Slow(at=5, ms=30.0, spin=False), duration=0.4, clock=WallClock(speed=4.0))
+    runner.run()
+    assert [e[1] for e in rec.events] == ["deadline-missed"]

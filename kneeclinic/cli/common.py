@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from kneeclinic.jsonio import json_default, json_safe
 from kneeclinic.plugins import PluginRegistry, load_plugins
 
 EXIT_OK = 0
@@ -67,26 +68,7 @@ def parse_options(pairs: Sequence[str], flag: str = "--option") -> dict[str, str
 
 
 def print_json(data: Any) -> None:
-    print(json.dumps(data, indent=2, sort_keys=False, allow_nan=False, default=_json_default))
-
-
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def json_safe(value: Any) -> Any:
-    """Replace NaN and infinities by None so that the JSON is strict."""
-    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
+    print(json.dumps(data, indent=2, sort_keys=False, allow_nan=False, default=json_default))
 
 
 Command = Callable[[argparse.Namespace], int]

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kneeclinic.control.condensed import Condensed, LiftedLinearModel, condense
-from kneeclinic.control.qp import BoxQpSolver, QpResult, make_solver
+from kneeclinic.control.qp import TIME_LIMIT_S, BoxQpSolver, QpResult, make_solver
 
 Array = NDArray[np.float64]
 
@@ -117,6 +117,7 @@ class CondensedMpc:
         *,
         solver: str = "osqp",
         output_bounds: tuple[float, float] | None = None,
+        time_limit_s: float | None = TIME_LIMIT_S,
     ) -> None:
         if output_bounds is not None and not output_bounds[0] < output_bounds[1]:
             raise ValueError(f"output bounds {output_bounds} must satisfy lower < upper")
@@ -143,7 +144,7 @@ class CondensedMpc:
         self._n_slack = n_slack
         self._G = np.vstack(rows) if rows else None
         self.solver_name = solver
-        self.solver: BoxQpSolver = make_solver(solver, self.H, self._G)
+        self.solver: BoxQpSolver = make_solver(solver, self.H, self._G, time_limit_s=time_limit_s)
         self._lb = np.concatenate([-np.ones(N), np.zeros(n_slack)])
         self._ub = np.concatenate([np.ones(N), np.full(n_slack, UNBOUNDED)])
 

@@ -4,8 +4,13 @@
 
 H and G are fixed per model and horizon (set up once); only f and the bounds change
 each tick. Both solvers take the same problem and return the same :class:`QpResult`.
-A failed, inaccurate or timed-out solve (over 10 ms of the 20 ms tick) is reported
-(``ok`` False), never raised: the controller falls back to a safe command and records why.
+A failed, inaccurate or timed-out solve (over 10 ms of the 20 ms tick, where the loop
+runs against real time) is reported (``ok`` False), never raised: the controller falls
+back to a safe command and records why.
+
+Both are deterministic for a given problem sequence when no time limit is set (a fast
+simulation): OSQP's adaptive rho is updated every ``RHO_INTERVAL`` iterations rather
+than at its default interval, which OSQP derives from the measured setup time.
 """
 
 from __future__ import annotations
@@ -24,7 +29,9 @@ Array = NDArray[np.float64]
 SolverName = Literal["osqp", "daqp"]
 SOLVERS: tuple[SolverName, ...] = ("osqp", "daqp")
 TIME_LIMIT_S = 0.010
-"""A solve that runs longer is abandoned and reported as failed (the controller then falls back)."""
+"""Against real time, a solve that runs longer is abandoned and reported as failed (the controller then falls back)."""
+RHO_INTERVAL = 25
+"""OSQP iterations between adaptive-rho updates: fixed, so that a solve does not depend on timing."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,7 @@ class OsqpSolver:
 
     def __init__(
         self, H: Array, G: Array | None = None, *, eps: float = 1e-8, max_iter: int = 10000,
-        time_limit_s: float = TIME_LIMIT_S,
+        time_limit_s: float | None = TIME_LIMIT_S,
     ) -> None:
         import osqp
 
@@ -77,7 +84,8 @@ class OsqpSolver:
             polishing=True,
             warm_starting=True,
             max_iter=max_iter,
-            time_limit=time_limit_s,
+            adaptive_rho_interval=RHO_INTERVAL,
+            **({"time_limit": time_limit_s} if time_limit_s is not None else {}),
         )
 
     def solve(self, f: Array, lb: Array, ub: Array, gl: Array | None = None, gu: Array | None = None) -> QpResult:
@@ -100,8 +108,8 @@ class DaqpSolver:
 
     name = "daqp"
 
-    def __init__(self, H: Array, G: Array | None = None, *, time_limit_s: float = TIME_LIMIT_S) -> None:
-        self.time_limit_s = time_limit_s
+    def __init__(self, H: Array, G: Array | None = None, *, time_limit_s: float | None = TIME_LIMIT_S) -> None:
+        self.time_limit_s = 0.0 if time_limit_s is None else time_limit_s  # DAQP: 0 = no limit
         self.H = np.ascontiguousarray(H, dtype=float)
         self.n = H.shape[0]
         self.G = np.ascontiguousarray(G if G is not None else np.zeros((0, self.n)), dtype=float)
@@ -124,9 +132,10 @@ class DaqpSolver:
                         iterations=int(info.get("iterations", 0)) if isinstance(info, dict) else 0)
 
 
-def make_solver(name: str, H: Array, G: Array | None = None) -> BoxQpSolver:
+def make_solver(name: str, H: Array, G: Array | None = None, *, time_limit_s: float | None = TIME_LIMIT_S) -> BoxQpSolver:
+    """The named solver for this problem; ``time_limit_s`` None: no wall-clock limit (fast simulation)."""
     if name == "osqp":
-        return OsqpSolver(H, G)
+        return OsqpSolver(H, G, time_limit_s=time_limit_s)
     if name == "daqp":
-        return DaqpSolver(H, G)
+        return DaqpSolver(H, G, time_limit_s=time_limit_s)
     raise ValueError(f"unknown QP solver '{name}' (available: {', '.join(SOLVERS)})")

@@ -1,0 +1,202 @@
+"""What a study worker does: run one job of the plan, skipping what is already done and verified.
+
+Every output is written under a temporary name and renamed into place only when it is
+complete (a session file when its summary is written, a model file by
+:func:`~kneeclinic.koopman.model_file.save_model`), so after a crash the real names hold
+only finished work. On a rerun a finished output is *verified* before it is skipped:
+
+- a session file must open, carry its summary, and record the planned participant,
+  mode, controller, protocol and seed, and (for a model-based run) the identity of the
+  model file now in place;
+- a model file must load and have been trained on exactly the collection files now in
+  place (their SHA-256 against the model's provenance) with the planned configuration.
+
+Anything else is set aside as ``*.invalid`` (never deleted: it may be worth a look) and
+redone; temporary leftovers of a crash are removed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from kneeclinic.koopman.model_file import ModelFileError, load_model, save_model
+from kneeclinic.plugins import PluginRegistry
+from kneeclinic.session import SessionConfig, prepare_session, run_prepared
+from kneeclinic.store.reader import SessionFile, SessionFileError
+from kneeclinic.study.plan import CollectJob, EvaluateJob, Job, SessionTask, StudyPlan, TrainJob, protocol_label
+
+if TYPE_CHECKING:
+    from kneeclinic.koopman.training import EpochReport
+
+Report = Callable[[str, dict[str, Any]], None]
+"""How a job reports progress: ``report(event, details)``; events are ``unit`` (one
+session or model finished; ``skipped`` says whether it was already there) and ``epoch``."""
+
+PARTIAL_SUFFIX = ".partial.h5"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def set_aside(path: Path) -> Path:
+    """Rename a finished-looking output that failed verification to ``<name>.invalid[-N]``."""
+    target = path.with_name(path.name + ".invalid")
+    n = 1
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{path.name}.invalid-{n}")
+    os.replace(path, target)
+    return target
+
+
+def model_identity(out: Path, plan: StudyPlan, task: SessionTask) -> str | None:
+    """The identity of the model file a session task runs with (None for model-free runs)."""
+    if task.model is None:
+        return None
+    return load_model(out / plan.model_job(task.model).file).info.get("identity", "")
+
+
+def session_is_done(path: Path, task: SessionTask, identity: str | None) -> bool:
+    """True when ``path`` is a finished session file of exactly this task (see module docstring)."""
+    if not path.exists():
+        return False
+    try:
+        with SessionFile.open(path) as session:
+            summary = session.summary
+            meta = session.metadata
+    except (SessionFileError, OSError):
+        return False
+    if summary is None:
+        return False
+    model = meta.get("model") or {}
+    controller = meta.get("controller") or {}
+    protocol = meta.get("protocol") or {}
+    return (
+        meta.get("participant") == task.participant.id
+        and meta.get("mode") == task.mode
+        and meta.get("seed") == task.seed
+        and controller.get("name") == task.controller
+        and protocol.get("name") == protocol_label(task.protocol)
+        and model.get("label") == task.model_label
+        and (identity is None or model.get("identity") == identity)
+    )
+
+
+def run_session_task(
+    task: SessionTask, out: Path, plan: StudyPlan, registry: PluginRegistry, *, report: Report
+) -> None:
+    """Run one session into its planned file, unless a verified one is already there."""
+    final = out / task.file
+    final.parent.mkdir(parents=True, exist_ok=True)
+    partial = final.with_name(final.stem + PARTIAL_SUFFIX)
+    partial.unlink(missing_ok=True)
+    identity = model_identity(out, plan, task)
+    if session_is_done(final, task, identity):
+        report("unit", {"what": str(task.file), "skipped": True})
+        return
+    if final.exists():
+        set_aside(final)
+    person = task.participant
+    config = SessionConfig(
+        participant=person.plant.participant,
+        participant_id=person.id,
+        mode=task.mode,
+        plant=person.plant.name,
+        plant_options=dict(person.plant.options),
+        controller=task.controller,
+        controller_options=dict(task.controller_options),
+        protocol=task.protocol,
+        duration_s=task.duration_s,
+        seed=task.seed,
+        data_dir=out,
+        model_path=out / plan.model_job(task.model).file if task.model is not None else None,
+    )
+    prepared = prepare_session(config, registry)
+    prepared = dataclasses.replace(prepared, path=partial)
+    try:
+        run_prepared(prepared)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    os.replace(partial, final)
+    report("unit", {"what": str(task.file), "skipped": False})
+
+
+def model_is_done(path: Path, job: TrainJob, out: Path) -> bool:
+    """True when ``path`` holds a model trained as planned on the collection files now in place."""
+    if not path.exists():
+        return False
+    try:
+        model = load_model(path)
+    except ModelFileError:
+        return False
+    info = model.info
+    if info.get("config") != job.config.to_dict():
+        return False
+    trained_on = sorted(entry.get("sha256", "") for entry in info.get("provenance", []))
+    in_place = sorted(_sha256(out / f) for f in job.sessions)
+    return trained_on == in_place
+
+
+def run_train_job(
+    job: TrainJob, out: Path, *, report: Report, cancel: threading.Event | None = None
+) -> None:
+    """Train one model from its participant's collection, unless a verified one is in place."""
+    from kneeclinic.koopman.pipeline import train_from_sessions  # torch only here
+
+    final = out / job.file
+    final.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in final.parent.glob(f".{final.name}.*.tmp"):
+        leftover.unlink(missing_ok=True)
+    if model_is_done(final, job, out):
+        report("unit", {"what": str(job.file), "skipped": True})
+        return
+    if final.exists():
+        set_aside(final)
+
+    def on_epoch(epoch: EpochReport) -> None:
+        report("epoch", {"epoch": epoch.epoch, "max_epochs": epoch.max_epochs, "val_rmse_deg": epoch.val_rmse_deg})
+
+    trained = train_from_sessions(
+        [out / f for f in job.sessions],
+        job.config,
+        participant=job.participant.id,
+        progress=on_epoch,
+        cancel=cancel,
+        threads=job.threads,
+    )
+    save_model(trained.model, final)
+    report("unit", {"what": str(job.file), "skipped": False})
+
+
+def run_job(job: Job, out: Path, plan: StudyPlan, registry: PluginRegistry, *, report: Report) -> None:
+    """Run one job of the plan (in whichever process the scheduler chose)."""
+    if isinstance(job, TrainJob):
+        run_train_job(job, out, report=report)
+        return
+    assert isinstance(job, (CollectJob, EvaluateJob))
+    for task in job.sessions:
+        run_session_task(task, out, plan, registry, report=report)
+
+
+__all__ = [
+    "PARTIAL_SUFFIX",
+    "Report",
+    "model_is_done",
+    "run_job",
+    "run_session_task",
+    "run_train_job",
+    "session_is_done",
+    "set_aside",
+]

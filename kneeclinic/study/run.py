@@ -1,0 +1,128 @@
+"""``kneeclinic batch``: check a study, run it into its folder (resuming), summarise and report.
+
+An output folder belongs to one study file: the first run copies the file there as
+``study.toml`` and records its SHA-256 in ``study.json``; a later run into the same
+folder must bring the same file (it then resumes), or it is refused before anything is
+touched. A lock file keeps two ``batch`` processes out of one folder.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from kneeclinic.plugins import PluginRegistry, load_plugins
+from kneeclinic.study.check import check_study
+from kneeclinic.study.plan import StudyPlan, make_plan
+from kneeclinic.study.scheduler import ScheduleOutcome, StudyProgress, run_plan
+from kneeclinic.study.spec import Study, StudyError
+from kneeclinic.jsonio import write_json_atomic
+from kneeclinic.study.summary import build_summary
+
+MARKER = "study.json"
+
+
+@dataclass
+class StudyResult:
+    """What a batch run produced."""
+
+    out: Path
+    plan: StudyPlan
+    outcome: ScheduleOutcome
+    summary: dict[str, Any]
+    summary_path: Path
+    report_path: Path | None
+
+
+def default_out_dir(study: Study) -> Path:
+    """Where a study's results go without ``--out``: ``studies-out/<study name>``."""
+    return Path("studies-out") / study.name
+
+
+def _check_out_dir(study: Study, out: Path) -> None:
+    """Refuse a folder that is a file, or that holds another study's results, before touching it."""
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"--out {out}: exists and is not a folder")
+    marker = out / MARKER
+    if marker.exists():
+        try:
+            recorded = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise StudyError(f"--out {out}: {MARKER} is unreadable ({exc}); choose another folder") from None
+        if recorded.get("sha256") != study.digest:
+            raise StudyError(
+                f"--out {out}: holds the results of another study file ({recorded.get('file', '?')}, "
+                f"sha256 {str(recorded.get('sha256', '?'))[:12]}); choose another --out to keep both"
+            )
+    elif out.is_dir() and any(out.iterdir()):
+        raise StudyError(f"--out {out}: is not empty and holds no study; choose an empty or new folder")
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    lock_path = out / ".lock"
+    handle = lock_path.open("a")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StudyError(f"--out {out}: another kneeclinic batch is running in this folder") from None
+        yield
+    finally:
+        handle.close()
+
+
+def _claim(study: Study, out: Path) -> None:
+    marker = out / MARKER
+    if not marker.exists():
+        (out / "study.toml").write_text(study.text, encoding="utf-8")
+        write_json_atomic({"name": study.name, "file": str(study.path), "sha256": study.digest}, marker)
+
+
+def run_study(
+    study: Study,
+    out: Path,
+    *,
+    jobs: int = 1,
+    registry: PluginRegistry | None = None,
+    plugins_dirs: Sequence[Path] = (),
+    progress: StudyProgress | None = None,
+    report: bool = True,
+    stop_requested: Callable[[], bool] | None = None,
+) -> StudyResult:
+    """Check ``study``, run (or resume) it into ``out``, and write ``summary.json`` and the report."""
+    if jobs < 1:
+        raise StudyError(f"--jobs {jobs}: must be at least 1")
+    registry = registry or load_plugins(list(plugins_dirs))
+    check_study(study, registry)
+    plan = make_plan(study)
+    _check_out_dir(study, out)
+    out.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        _claim(study, out)
+        outcome = run_plan(
+            plan,
+            out,
+            jobs=jobs,
+            registry=registry,
+            plugins_dirs=plugins_dirs,
+            progress=progress,
+            stop_requested=stop_requested,
+        )
+        summary = build_summary(plan, out, outcome)
+        summary_path = out / "summary.json"
+        write_json_atomic(summary, summary_path)
+        report_path = None
+        if report:
+            from kneeclinic.study.report import write_report  # matplotlib only when reporting
+
+            report_path = write_report(summary, plan, out)
+    return StudyResult(out, plan, outcome, summary, summary_path, report_path)
+
+
+__all__ = ["StudyResult", "default_out_dir", "run_study"]

@@ -1,0 +1,144 @@
+"""``kneeclinic batch`` end to end on the shipped smoke study: files, summary.json, report, resume.
+
+The smoke study runs once per test session (two worker processes); the kill test runs it
+again in a subprocess that is SIGKILLed midway and then resumed, and must end with the
+same summary (timings aside) as the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import h5py
+import pytest
+
+from kneeclinic.study.run import run_study
+from kneeclinic.study.spec import load_study
+from kneeclinic.study.summary import without_timings
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "studies" / "smoke.toml"
+
+RUN_KEYS = {"participant", "mode", "controller", "model", "protocol", "rmse_deg", "duration_s", "safety_events",
+            "file", "tick_ms_p50", "tick_ms_p99"}
+MODEL_KEYS = {"participant", "emg", "val_rmse_deg_by_step", "train_seconds"}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("smoke") / "out"
+    result = run_study(load_study(SMOKE), out, jobs=2)
+    assert result.outcome.ok, (result.outcome.failed, result.outcome.skipped)
+    return out
+
+
+def _summary(out: Path) -> dict[str, Any]:
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_smoke_study_writes_every_file_and_a_complete_summary(smoke_run: Path) -> None:
+    summary = _summary(smoke_run)
+    assert summary["complete"] is True
+    # 2 participants x (2 x 2 x 2 personalized + 2 x 2 x 2 non-personalized + 2 x 1 x 2 pid)
+    assert len(summary["runs"]) == 40 == summary["planned"]["runs"]
+    for run in summary["runs"]:
+        assert RUN_KEYS <= set(run)
+        assert (smoke_run / run["file"]).is_file()
+        assert run["status"] in ("completed", "faulted")  # a tiny model may trip the supervisor: that is data
+        assert run["duration_s"] <= 10.0 + 1e-9
+        if run["status"] == "faulted":
+            assert run["safety_events"] > 0
+        assert run["rmse_deg"] > 0
+    assert sum(r["status"] == "completed" for r in summary["runs"]) >= 30
+    labels = {(r["controller"], r["model"]) for r in summary["runs"]}
+    assert labels == {("kmpc", "personalized"), ("kmpc", "non-personalized"), ("pid", "none")}
+    assert {r["model_participant"] for r in summary["runs"] if r["model"] == "non-personalized"} == {"D0"}
+    assert all(r["model_participant"] == r["participant"] for r in summary["runs"] if r["model"] == "personalized")
+
+    assert len(summary["models"]) == 5  # P1, P4 with and without EMG; D0 with EMG
+    for model in summary["models"]:
+        assert MODEL_KEYS <= set(model)
+        assert len(model["val_rmse_deg_by_step"]) == 16
+        assert all(v > 0 for v in model["val_rmse_deg_by_step"])
+        assert (smoke_run / model["file"]).is_file()
+    assert len(summary["collection"]) == 3 * 2 * 2  # P1, P4 and D0: 2 groups x 2 modes
+    assert (smoke_run / "study.toml").read_text() == SMOKE.read_text()
+    assert not list(smoke_run.rglob("*.partial.h5"))
+
+
+def test_smoke_report_has_the_papers_tables_and_figures(smoke_run: Path) -> None:
+    report = (smoke_run / "report.md").read_text()
+    for heading in (
+        "## The paper's findings on this cohort",
+        "## Prediction error: EMG vs no-EMG",
+        "## Table I: personalized vs non-personalized models",
+        "## Personalization on `sine-0.20hz-90-120`",
+        "## Table II: kmpc (personalized) vs pid",
+        "## Tracking-error distributions",
+        "## Per-tick controller compute time",
+    ):
+        assert heading in report
+    for figure in ("prediction-error", "prediction-examples", "generalisation", "personalization", "error-histograms", "compute"):
+        png = smoke_run / "figures" / f"{figure}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"figures/{figure}.png" in report
+    for person in ("P1", "P4"):
+        assert f"| {person} |" in report
+
+
+def test_rerun_skips_what_is_done_and_redoes_a_damaged_file(smoke_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "copy"
+    shutil.copytree(smoke_run, out)
+    (out / ".lock").unlink(missing_ok=True)
+    before = _summary(out)
+    victim = out / before["runs"][3]["file"]
+    victim.write_bytes(victim.read_bytes()[:5000])  # a crash mid-write, say
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*.h5") if p != victim}
+
+    result = run_study(load_study(SMOKE), out, jobs=1)
+    assert result.outcome.ok
+    assert without_timings(result.summary) == without_timings(before)
+    assert (victim.parent / (victim.name + ".invalid")).exists()
+    with h5py.File(victim, "r") as h5:
+        assert "summary" in h5
+    assert all(p.stat().st_mtime_ns == t for p, t in mtimes.items()), "verified files must not be rewritten"
+
+
+def _batch(out: Path, *extra: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "kneeclinic.cli.main", "batch", str(SMOKE), "--out", str(out), "--jobs", "1", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def test_killing_a_batch_midway_and_rerunning_completes_with_identical_results(smoke_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    process = _batch(out)
+    deadline = time.monotonic() + 120
+    # kill once models exist and the evaluations have begun: mid-study, most likely mid-session
+    while time.monotonic() < deadline and process.poll() is None:
+        if list(out.glob("participants/*/sessions/kmpc-*/*.h5")):
+            break
+        time.sleep(0.02)
+    assert process.poll() is None, "the batch finished before it could be killed"
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not (out / "summary.json").exists()
+
+    rerun = _batch(out, "--json")
+    output, _ = rerun.communicate(timeout=240)
+    assert rerun.returncode == 0, output.decode()
+    record = json.loads(output.decode()[output.decode().index("{"):])
+    assert record["complete"] is True
+    assert not list(out.rglob("*.partial.h5"))
+    assert without_timings(_summary(out)) == without_timings(_summary(smoke_run))
