@@ -33,7 +33,7 @@ def _save(fig: plt.Figure, path: Path) -> Path:
 
 
 def _grid(n: int, width: float = 3.2, height: float = 2.6) -> tuple[plt.Figure, list[plt.Axes]]:
-    cols = min(n, 5)
+    cols = min(n, 3)
     rows = math.ceil(n / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False, layout="constrained")
     flat = list(axes.ravel())
@@ -49,8 +49,10 @@ def prediction_error(ablations: Sequence[Ablation], path: Path) -> Path:
         steps = np.arange(1, len(a.emg) + 1)
         ax.plot(steps, a.emg, color=BLUE, marker="o", ms=3, label="EMG")
         ax.plot(steps, a.no_emg, color=ORANGE, marker="s", ms=3, ls="--", label="no EMG")
-        if a.edmdc:
+        if a.edmdc:  # the baseline is far worse at long horizons: show it without letting it set the scale
+            top = 1.25 * max(max(a.emg), max(a.no_emg))
             ax.plot(steps, a.edmdc, color=GREY, ls=":", label="EDMDc (EMG)")
+            ax.set_ylim(0, top)
         ax.set_title(a.participant)
         ax.set_xlabel("prediction step")
         ax.grid(alpha=0.3)
@@ -159,13 +161,13 @@ def compute_times(samples: Mapping[str, NDArray[np.float64]], budget_ms: float, 
     """Per-tick controller compute time by controller, against the tick and the safety budget."""
     names = list(samples)
     fig, ax = plt.subplots(figsize=(6.4, 0.9 + 0.55 * max(1, len(names))), layout="constrained")
-    data = [np.maximum(samples[n], 1e-4) for n in names]
+    data = [samples[n][samples[n] > 0] for n in names]
     ax.boxplot(data, orientation="horizontal", whis=(1, 99), showfliers=False, tick_labels=names)
     ax.set_xscale("log")
     ax.axvline(budget_ms, color="red", ls="--", lw=1, label=f"safety budget {budget_ms:g} ms")
     ax.axvline(20.0, color="black", ls=":", lw=1, label="tick 20 ms")
     ax.set_xlabel("controller compute per tick (ms, log; whiskers p1-p99)")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="x", alpha=0.3)
     return _save(fig, path)
 
