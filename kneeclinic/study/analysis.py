@@ -4,7 +4,8 @@ Pure functions of the summary (no files, no plotting), so the report and the tes
 the same numbers. Pairs are matched on (participant, mode, protocol, repeat): the plan
 gives those sessions the same seed whatever the controller or model, so a pair differs
 only in what is being compared. Tests are two-sided paired t-tests (scipy), as the
-paper's significance stars; with fewer than two pairs there is no test (``p = None``).
+paper's significance stars; with fewer than two pairs, or differences that do not vary,
+there is no test (``p = None``).
 """
 
 from __future__ import annotations
@@ -131,7 +132,9 @@ def paired(a: Sequence[Run], b: Sequence[Run]) -> PairedTest:
     xb = np.array([p[1] for p in pairs])
     p_value: float | None = None
     t_value: float | None = None
-    if len(pairs) >= 2 and np.any(xa != xb):
+    diff = xa - xb
+    # no test without at least two pairs, or when the differences do not vary at all
+    if len(pairs) >= 2 and not np.allclose(diff, diff[0], rtol=1e-9, atol=1e-12):
         result = stats.ttest_rel(xa, xb)
         p_value, t_value = float(result.pvalue), float(result.statistic)
     return PairedTest(float(xa.mean()), float(xb.mean()), len(pairs), p_value, t_value)
