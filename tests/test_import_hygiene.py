@@ -19,6 +19,14 @@ HEADLESS = [
     "kneeclinic.store.session_file",
     "kneeclinic.store.reader",
     "kneeclinic.plugins",
+    # the clinic workflow's core, which the TUI calls
+    "kneeclinic.participants",
+    "kneeclinic.device",
+    "kneeclinic.calibration_wizard",
+    "kneeclinic.collection_plan",
+    "kneeclinic.history",
+    "kneeclinic.background",
+    "kneeclinic.training_job",
 ]
 
 

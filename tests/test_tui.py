@@ -1,4 +1,7 @@
-"""The TUI, driven by Textual's pilot as a user would; snapshots of its screens."""
+"""The TUI's first screen, demo session, E-stop and quit, driven by Textual's pilot as a user would.
+
+The whole workflow is in ``test_tui_pilot.py``, the screens' snapshots in ``test_tui_snapshots.py``.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +12,9 @@ import pytest
 
 from kneeclinic.safety import SafetyState
 from kneeclinic.store import SessionFile
-from kneeclinic.tui.app import KneeClinicApp, SessionScreen, StartScreen
+from kneeclinic.tui.app import KneeClinicApp
+from kneeclinic.tui.participants import ParticipantsScreen
+from kneeclinic.tui.therapy import LiveSessionScreen
 
 
 async def wait_for(predicate, timeout_s: float = 30.0) -> None:
@@ -25,7 +30,7 @@ async def test_start_screen_explains_where_to_begin(data_dir: Path, registry) ->
     app = KneeClinicApp(data_dir=data_dir, registry=registry)
     async with app.run_test(size=(100, 30)) as pilot:
         await pilot.pause()
-        assert isinstance(app.screen, StartScreen)
+        assert isinstance(app.screen, ParticipantsScreen)
         text = str(app.screen.query_one("#welcome").render())
         assert "Where to begin" in text and "E-stop" in text
 
@@ -35,7 +40,7 @@ async def test_demo_session_estop_rearm_and_stop(data_dir: Path, registry) -> No
     async with app.run_test(size=(100, 30)) as pilot:
         await pilot.press("d")
         screen = app.screen
-        assert isinstance(screen, SessionScreen)
+        assert isinstance(screen, LiveSessionScreen)
         await wait_for(lambda: screen.live.snapshot().ticks > 60)
         await pilot.press("space")
         await wait_for(lambda: screen.live.snapshot().state is SafetyState.SAFE)
@@ -43,7 +48,7 @@ async def test_demo_session_estop_rearm_and_stop(data_dir: Path, registry) -> No
         await wait_for(lambda: screen.live.snapshot().ticks > safe_at + 100)
         assert screen.live.snapshot().state is SafetyState.SAFE  # no automatic resume
         await pilot.pause()
-        assert "SAFE STATE" in str(screen.query_one("#status").render())
+        assert "SAFE STATE" in str(screen.query_one("#safety-bar").render())  # the bar on top says so
         # Re-arming is refused while a fault persists (the vented leg may still swing below the
         # safe range); the screen says why, and the clinician presses again, as here.
         for _ in range(40):
@@ -54,7 +59,7 @@ async def test_demo_session_estop_rearm_and_stop(data_dir: Path, registry) -> No
             assert "re-arm" in screen.message
         assert screen.live.snapshot().state is SafetyState.ARMED
         await pilot.press("s")
-        await wait_for(lambda: screen.file_closed.is_set())
+        await wait_for(lambda: screen.session.closed.is_set())
         assert [e.kind for e in screen.live.snapshot().events] == ["estop", "rearmed"]
     (path,) = (data_dir / "participants" / "P1" / "sessions").glob("*.h5")
     with SessionFile.open(path) as session:
@@ -78,6 +83,18 @@ async def test_quit_during_a_session_closes_the_file(data_dir: Path, registry) -
         assert session.completed and session.summary["status"] == "stopped"
 
 
-def test_snapshot_start_screen(snap_compare, data_dir: Path, registry) -> None:
+async def test_a_plugin_error_is_a_message_not_a_crash(data_dir: Path, registry) -> None:
+    """KMPC without a model cannot be built: the live screen says why, the app keeps running."""
+    from dataclasses import replace
+
     app = KneeClinicApp(data_dir=data_dir, registry=registry)
-    assert snap_compare(app, terminal_size=(100, 30))
+    async with app.run_test(size=(100, 30)) as pilot:
+        config = replace(app.demo_config(), controller="kmpc", realtime=False)
+        screen = LiveSessionScreen(config)
+        await app.push_screen(screen)
+        await wait_for(lambda: screen.session is not None and screen.session.closed.is_set())
+        await pilot.pause(0.2)
+        assert screen.session.error is not None and "needs a Koopman model" in screen.session.error
+        assert "could not run" in screen.message and "needs a Koopman model" in screen.message
+        assert app.is_running
+    assert not list(data_dir.rglob("*.h5"))  # nothing was written

@@ -1,188 +1,68 @@
-"""The clinician's terminal application (a first version: start screen and a live session).
+"""The clinician's terminal application: one participant from registration to results.
 
-A thin layer over the headless core: the session is prepared and run by
-:mod:`kneeclinic.session` in a worker thread, the control loop owns its own thread
-and clock, and this screen only reads the :class:`~kneeclinic.live.LiveBuffer` it
-publishes, redrawing at 10 Hz from a timer.
+A thin layer over the headless core. The screens (one module each in this folder) call
+core functions — participant records (:mod:`kneeclinic.participants`), the device and its
+vented monitor (:mod:`kneeclinic.device`), the calibration wizard's steps
+(:mod:`kneeclinic.calibration_wizard`), the collection plan
+(:mod:`kneeclinic.collection_plan`), training (:mod:`kneeclinic.koopman.pipeline`), one
+session in a thread (:mod:`kneeclinic.background`), and what a participant has done
+(:mod:`kneeclinic.history`). Everything that moves the knee runs through
+:func:`~kneeclinic.session.prepare_session` / :func:`~kneeclinic.session.run_prepared`
+and its safety supervisor; the control loop owns its thread and clock, and the screens
+read the :class:`~kneeclinic.live.LiveBuffer` it publishes from a 10 Hz timer.
+
+The app holds the workflow's state: the data folder, the plugin registry, the chosen
+device, and the open participant. Keys 1-7 go to the workflow's screens, F1 is help,
+ctrl+p the command palette (its commands follow the current screen), ctrl+q quits after
+stopping whatever runs and closing its files.
 """
 
 from __future__ import annotations
 
-import threading
+import sys
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from textual import work
-from textual.app import App, ComposeResult
+from textual.app import App, SystemCommand
 from textual.binding import Binding
-from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
-from textual.widgets import DataTable, Footer, Header, Sparkline, Static
 
-from kneeclinic.live import LiveBuffer
+from kneeclinic.collection_plan import CollectionPlan
+from kneeclinic.device import DeviceSettings, list_serial_ports
+from kneeclinic.participants import Participant
 from kneeclinic.plugins import PluginRegistry, load_plugins
-from kneeclinic.protocols import list_protocols
-from kneeclinic.runner import SessionRunner
-from kneeclinic.safety import SafetyState
-from kneeclinic.session import SessionConfig, prepare_session, run_prepared
+from kneeclinic.session import SessionConfig
+from kneeclinic.store.ids import DataLayout
 
-WELCOME = """\
-[b]kneeclinic[/b] guides one participant through calibration, PID data collection,
-personalized Koopman model training and KMPC therapy on the soft knee exoskeleton.
 
-[b]Where to begin:[/b] press [b]d[/b] to run a demo session: the PID controller moves
-the simulated participant P1 through the paper's 0.20 Hz 90-120 degree sine, passive,
-for 30 s. [b]space[/b] is the E-stop on every screen that moves the knee.
+class Stoppable(Protocol):
+    """Something a screen runs in the background (a session, a collection, a monitor, training)."""
 
-Headless, the same session is: [i]kneeclinic run --participant P1 --duration 30[/i]
+    def end(self, timeout_s: float = 10.0) -> bool: ...
+
+    @property
+    def done(self) -> bool: ...
+
+
+WORKFLOW: tuple[tuple[str, str, str], ...] = (
+    ("1", "participants", "Participants: list, create, open"),
+    ("2", "device", "Device: plant, port, live sensors"),
+    ("3", "calibration", "Calibration wizard"),
+    ("4", "collection", "PID data collection"),
+    ("5", "training", "Train a personalized model"),
+    ("6", "therapy", "Therapy session (KMPC or any controller)"),
+    ("7", "results", "Results of the latest session"),
+)
+GIL_SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's GIL switch interval while the app runs (Python's default is 5 ms).
+
+The control loop shares the interpreter with the UI thread; when it wakes for a tick
+while the UI holds the GIL, it waits up to one switch interval. A short interval bounds
+that wait well under the 2 ms deadline-slip target (``benchmarks/tui_deadline.py``).
 """
 
-
-class StartScreen(Screen[None]):
-    """What a new user sees first: where to begin, and what is installed."""
-
-    BINDINGS = [Binding("d", "demo", "Demo session", id="demo")]
-
-    def compose(self) -> ComposeResult:
-        yield Header(show_clock=False)
-        with Vertical(id="start"):
-            yield Static(WELCOME, id="welcome")
-            with Horizontal(id="tables"):
-                yield DataTable(id="plugins", cursor_type="none", zebra_stripes=True)
-                yield DataTable(id="protocols", cursor_type="none", zebra_stripes=True)
-        yield Footer()
-
-    def on_mount(self) -> None:
-        app = self.app
-        assert isinstance(app, KneeClinicApp)
-        plugins = self.query_one("#plugins", DataTable)
-        plugins.add_columns("kind", "plugin", "version")
-        for reg in app.registry.all():
-            plugins.add_row(reg.kind, reg.name, reg.version)
-        protocols = self.query_one("#protocols", DataTable)
-        protocols.add_columns("protocol", "kind")
-        for info in list_protocols([app.data_dir / "protocols"]):
-            protocols.add_row(info.name, info.kind)
-
-    def action_demo(self) -> None:
-        app = self.app
-        assert isinstance(app, KneeClinicApp)
-        app.push_screen(SessionScreen(app.demo_config()))
-
-
-class SessionScreen(Screen[None]):
-    """One running session: live angle and reference, duty, RMSE, safety state; E-stop always."""
-
-    BINDINGS = [
-        Binding("space", "estop", "E-STOP", id="estop", priority=True),
-        Binding("r", "rearm", "Re-arm", id="rearm"),
-        Binding("s", "stop", "Stop session", id="stop"),
-        Binding("escape", "leave", "Back", id="back"),
-    ]
-
-    def __init__(self, config: SessionConfig) -> None:
-        super().__init__()
-        self.config = config
-        self.live = LiveBuffer(capacity=500)
-        self.runner: SessionRunner | None = None
-        self.message = "calibrating…"
-        self.cancelled = threading.Event()
-        self.file_closed = threading.Event()
-        """Set once the session file is closed (or the session never started)."""
-
-    def compose(self) -> ComposeResult:
-        yield Header(show_clock=False)
-        with Vertical(id="session"):
-            yield Static("", id="status")
-            yield Static("knee angle (deg)", classes="label")
-            yield Sparkline([], id="angle")
-            yield Static("reference (deg)", classes="label")
-            yield Sparkline([], id="reference")
-            yield Static("duty", classes="label")
-            yield Sparkline([], id="duty")
-            yield Static("", id="events")
-        yield Footer()
-
-    def on_mount(self) -> None:
-        self.run_session()
-        self.set_interval(0.1, self.refresh_view)
-
-    @work(thread=True, exclusive=True, group="session")
-    def run_session(self) -> None:
-        app = self.app
-        assert isinstance(app, KneeClinicApp)
-        try:
-            prepared = prepare_session(self.config, app.registry)
-            if self.cancelled.is_set():
-                self.message = "cancelled before the session started"
-                prepared.plant.close()
-                return
-            self.message = f"recording to {prepared.path}"
-            result = run_prepared(prepared, live=self.live, on_runner=self._attach_runner)
-            self.message = (
-                f"{result.status}: RMSE {result.rmse_deg:.2f} deg over {result.duration_s:.0f} s; "
-                f"saved {prepared.path}"
-            )
-        except Exception as exc:  # a plugin or setup error is shown, never a crash
-            self.message = f"[red]session could not run: {exc}[/red]"
-        finally:
-            self.file_closed.set()
-
-    def end_session(self, timeout_s: float = 5.0) -> None:
-        """Stop the loop and wait until the session file is closed, so nothing is left half-written."""
-        self.cancelled.set()
-        if self.runner is not None:
-            self.runner.stop()
-        if self.is_mounted:
-            self.file_closed.wait(timeout_s)
-
-    def _attach_runner(self, runner: SessionRunner) -> None:
-        self.runner = runner
-        if self.cancelled.is_set():
-            runner.stop()
-
-    def refresh_view(self) -> None:
-        self._show_runner_messages()
-        snap = self.live.snapshot()
-        state = "[b red]SAFE STATE[/b red]" if snap.state is SafetyState.SAFE else "[b green]armed[/b green]"
-        angle = f"{snap.angle_deg[-1]:6.1f}" if snap.ticks else "   -  "
-        rmse = f"{snap.running_rmse_deg:5.2f}" if snap.ticks else "  -  "
-        self.query_one("#status", Static).update(
-            f"{state}   t = {snap.ticks * 0.02:5.1f} s   angle {angle} deg   RMSE {rmse} deg\n{self.message}"
-        )
-        with self.app.batch_update():
-            self.query_one("#angle", Sparkline).data = list(snap.angle_deg[-200:])
-            self.query_one("#reference", Sparkline).data = list(snap.reference_deg[-200:])
-            self.query_one("#duty", Sparkline).data = list(snap.duty[-200:])
-            lines = [f"t={e.time_s:6.2f} s  {e.kind}: {e.message}" for e in snap.events[-4:]]
-            self.query_one("#events", Static).update("\n".join(lines) or "no safety events")
-
-    def action_estop(self) -> None:
-        if self.runner is not None:
-            self.runner.estop()
-        self.message = "[b red]E-stop pressed: actuator vented. Press r to re-arm.[/b red]"
-
-    def action_rearm(self) -> None:
-        if self.runner is not None:
-            self.runner.request_rearm()
-            self.message = "re-arm requested"
-
-    def _show_runner_messages(self) -> None:
-        """Show what the loop said since the last redraw (a refused re-arm, say)."""
-        runner = self.runner
-        latest = None
-        while runner is not None and runner.messages:
-            latest = runner.messages.popleft()
-        if latest is not None:
-            self.message = f"[b yellow]{latest} (press r again when it is clear)[/b yellow]"
-
-    def action_stop(self) -> None:
-        if self.runner is not None:
-            self.runner.stop()
-
-    def action_leave(self) -> None:
-        self.end_session()
-        self.app.pop_screen()
+NEEDS_PARTICIPANT = {"calibration", "collection", "training", "therapy", "results"}
 
 
 class KneeClinicApp(App[int]):
@@ -191,16 +71,22 @@ class KneeClinicApp(App[int]):
     TITLE = "kneeclinic"
     SUB_TITLE = "soft knee exoskeleton rehabilitation"
     CSS = """
-    #welcome { padding: 1 2; }
-    #tables { height: 1fr; }
-    #tables DataTable { width: 1fr; margin: 0 1; }
-    #session { padding: 0 1; }
-    #status { height: 2; }
-    .label { color: $text-muted; }
-    Sparkline { height: 3; }
-    #events { height: 5; margin-top: 1; }
+    Screen { layout: vertical; }
+    .title { text-style: bold; color: $accent; }
+    .muted { color: $text-muted; }
+    .form-row { height: 1; margin-bottom: 1; }
+    .form-row Label { width: 18; }
+    .form-row Input { width: 1fr; margin-right: 1; }
+    .form-row Select { width: 1fr; margin-right: 1; }
+    .message { height: auto; min-height: 1; color: $warning; }
+    .buttons { height: 1; }
+    .buttons Button { margin-right: 1; }
     """
-    BINDINGS = [Binding("ctrl+q", "quit", "Quit", id="quit", priority=True)]
+    BINDINGS = [
+        Binding("ctrl+q", "quit", "Quit", id="quit", priority=True),
+        Binding("f1", "help", "Help", id="help"),
+        *[Binding(key, f"goto('{name}')", text.split(":")[0], id=f"goto-{name}", show=False) for key, name, text in WORKFLOW],
+    ]
 
     def __init__(
         self,
@@ -210,14 +96,39 @@ class KneeClinicApp(App[int]):
         registry: PluginRegistry | None = None,
         demo_speed: float = 1.0,
         demo_duration_s: float = 30.0,
+        device: DeviceSettings | None = None,
+        collection_plan: CollectionPlan | None = None,
+        training_overrides: Mapping[str, Any] | None = None,
+        recording_s: float = 3.0,
+        port_lister: Callable[[], list[tuple[str, str]]] = list_serial_ports,
+        cursor_blink: bool = True,
+        gil_switch_interval_s: float | None = GIL_SWITCH_INTERVAL_S,
     ) -> None:
         super().__init__()
         self.data_dir = data_dir
+        self.layout = DataLayout(data_dir)
         self.registry = registry or load_plugins(list(plugins_dirs or []) + [data_dir / "plugins"])
         self.demo_speed = demo_speed
         self.demo_duration_s = demo_duration_s
+        self.device = device or DeviceSettings(speed=demo_speed)
+        self.collection_plan = collection_plan or CollectionPlan()
+        self.training_overrides: dict[str, Any] = dict(training_overrides or {})
+        """Applied to the chosen preset's TrainingConfig (tests and demos train small models)."""
+        self.recording_s = recording_s
+        """Seconds of each calibration recording (IMU zero, EMG rest, each MVC)."""
+        self.port_lister = port_lister
+        self.cursor_blink_enabled = cursor_blink
+        self.participant: Participant | None = None
+        self.last_session: Path | None = None
+        """The latest session file written by this app (the results screen shows it)."""
+        self._jobs: list[Stoppable] = []
+        self.gil_switch_interval_s = gil_switch_interval_s
+        self._previous_switch_interval = sys.getswitchinterval()
+
+    # ----------------------------------------------------------------- state
 
     def demo_config(self) -> SessionConfig:
+        """The start screen's demo: PID, simulated P1, the paper's sine, passive."""
         return SessionConfig(
             participant="P1",
             mode="passive",
@@ -228,15 +139,107 @@ class KneeClinicApp(App[int]):
             stop_after_fault_s=None,  # stay in the safe state until the clinician re-arms or stops
         )
 
+    def track(self, job: Stoppable) -> None:
+        """Remember a background job, so that quitting stops it and closes its files."""
+        self._jobs = [j for j in self._jobs if not j.done]
+        self._jobs.append(job)
+
+    def busy(self) -> bool:
+        """True while something tracked still runs (a session, a collection, training...)."""
+        self._jobs = [j for j in self._jobs if not j.done]
+        return bool(self._jobs)
+
+    def rel(self, path: Path | None) -> str:
+        """A path as shown to the user: relative to the data folder where it lies inside it."""
+        from kneeclinic.history import relative_to_data
+
+        return "-" if path is None else relative_to_data(path, self.layout)
+
+    def open_participant(self, record: Participant) -> None:
+        self.participant = record
+        self.sub_title = f"participant {record.id} ({record.leg_side} leg)"
+
+    # ------------------------------------------------------------ navigation
+
     def on_mount(self) -> None:
-        self.push_screen(StartScreen())
+        from kneeclinic.tui.participants import ParticipantsScreen
+
+        if self.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.gil_switch_interval_s)
+        self.push_screen(ParticipantsScreen())
         for error in self.registry.errors:
             self.notify(f"plugin {error.source} failed to load: {error.message}", severity="error", timeout=10)
 
+    def on_unmount(self) -> None:
+        sys.setswitchinterval(self._previous_switch_interval)
+
+    def make_screen(self, name: str) -> Screen[Any]:
+        """A fresh instance of a workflow screen."""
+        from kneeclinic.tui import calibration, collection, device, participants, results, therapy, training
+
+        factories: dict[str, Callable[[], Screen[Any]]] = {
+            "participants": participants.ParticipantsScreen,
+            "device": device.DeviceScreen,
+            "calibration": calibration.CalibrationScreen,
+            "collection": collection.CollectionScreen,
+            "training": training.TrainingScreen,
+            "therapy": therapy.TherapySetupScreen,
+            "results": lambda: results.ResultsScreen(self.last_session),
+        }
+        return factories[name]()
+
+    def action_goto(self, name: str) -> None:
+        """Go to a workflow screen (on top of the participants screen); refused while something runs."""
+        if self.busy():
+            self.notify("Something is running: stop it first (s), or E-stop (space).", severity="warning")
+            return
+        if name in NEEDS_PARTICIPANT and self.participant is None:
+            self.notify("Open a participant first (1: participants, n: new).", severity="warning")
+            return
+        self.go_home()
+        if name != "participants":
+            self.push_screen(self.make_screen(name))
+
+    def go_home(self) -> None:
+        """Back to the participants screen (the bottom of the stack)."""
+        from kneeclinic.tui.participants import ParticipantsScreen
+
+        while len(self.screen_stack) > 2 or (
+            len(self.screen_stack) == 2 and not isinstance(self.screen, ParticipantsScreen)
+        ):
+            self.pop_screen()
+        if isinstance(self.screen, ParticipantsScreen):
+            self.screen.refresh_participants()
+
+    def action_help(self) -> None:
+        from kneeclinic.tui.help import HelpScreen
+
+        if not isinstance(self.screen, HelpScreen):
+            self.push_screen(HelpScreen())
+
+    def get_system_commands(self, screen: Screen[Any]) -> Iterable[SystemCommand]:
+        """The palette: the workflow's screens, the current screen's own actions, then Textual's."""
+        for key, name, text in WORKFLOW:
+            yield SystemCommand(f"{key} {text}", f"go to the {name} screen", lambda n=name: self.action_goto(n))
+        yield SystemCommand("Help (F1)", "keys, workflow and safety", self.action_help)
+        for binding in getattr(screen, "BINDINGS", []):
+            if isinstance(binding, Binding) and binding.description:
+                action = binding.action
+                yield SystemCommand(
+                    f"{binding.description} ({binding.key})",
+                    f"on this screen: {binding.description.lower()}",
+                    lambda a=action, s=screen: self.call_later(s.run_action, a),
+                )
+        yield from super().get_system_commands(screen)
+
     async def action_quit(self) -> None:
+        """Stop whatever runs (each session's file is closed with status ``stopped``), then exit."""
+        for job in list(self._jobs):
+            job.end()
         for screen in self.screen_stack:
-            if isinstance(screen, SessionScreen):
-                screen.end_session()
+            end = getattr(screen, "end_all", None)
+            if end is not None:
+                end()
         self.exit(0)
 
 

@@ -1,0 +1,306 @@
+"""The calibration wizard: each step runs a headless function of :mod:`kneeclinic.calibration_wizard`.
+
+Steps 1-5 record with the actuator vented (nothing can move the knee); saving stores
+the calibration with the participant (every later session file records it) and applies
+the range-of-motion check's safe range to the participant's record; the actuator check
+is a short session through the safety supervisor, with the E-stop on space.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Vertical
+from textual.screen import Screen
+from textual.widgets import DataTable, Footer, Header, Static
+from textual.worker import Worker, WorkerState
+
+from kneeclinic.background import BackgroundSession
+from kneeclinic.calibration import CalibrationError, load_calibration, save_calibration
+from kneeclinic.calibration_wizard import (
+    CalibrationDraft,
+    actuator_check_config,
+    judge_actuator_check,
+    range_of_motion,
+    record_emg,
+    zero_imu,
+)
+from kneeclinic.device import connected
+from kneeclinic.errors import describe_exception
+from kneeclinic.live import LiveBuffer
+from kneeclinic.participants import ParticipantError, set_safe_range
+from kneeclinic.tui.base import app_of
+from kneeclinic.tui.widgets import PlotView, SafetyBar, Series
+
+
+@dataclass(frozen=True)
+class Step:
+    key: str
+    title: str
+    instruction: str
+
+
+STEPS: tuple[Step, ...] = (
+    Step("imu", "IMU zero", "Leg hanging relaxed at 90 degrees; the participant keeps still."),
+    Step("rom", "Range of motion", "The participant extends as far as comfortable and back, on their own (vented)."),
+    Step("relax", "EMG rest", "Relax completely: the noise floor of each EMG channel."),
+    Step("mvc-extension", "MVC extensor", "Hold the shank; the participant extends the knee as hard as possible."),
+    Step("mvc-flexion", "MVC flexor", "Hold the shank; the participant flexes the knee as hard as possible."),
+    Step("save", "Save", "Store the calibration with the participant and apply the measured safe range."),
+    Step("check", "Actuator check", "The PID ramps the knee to 105 deg and holds, under the supervisor (space: E-stop)."),
+)
+
+
+class CalibrationScreen(Screen[None]):
+    """The calibration wizard for the open participant."""
+
+    AUTO_FOCUS = "#steps"
+    """Not a text field: digits and letters stay the screen's keys until the user picks a field."""
+
+    BINDINGS = [
+        Binding("space", "estop", "E-STOP", id="estop", priority=True),
+        Binding("enter", "run_selected", "Run step", id="run-step"),
+        Binding("n", "run_next", "Next step", id="next-step"),
+        Binding("w", "save", "Save calibration", id="save"),
+        Binding("r", "rearm", "Re-arm", id="rearm"),
+        Binding("s", "stop", "Stop check", id="stop"),
+        Binding("escape", "leave", "Back", id="back"),
+    ]
+    DEFAULT_CSS = """
+    CalibrationScreen #wizard { padding: 0 1; }
+    CalibrationScreen #steps { height: auto; max-height: 9; }
+    CalibrationScreen #instruction { height: 2; }
+    CalibrationScreen #calibration-plot { height: 1fr; min-height: 4; }
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.draft = CalibrationDraft()
+        self.results: dict[str, str] = {}
+        self.live = LiveBuffer(capacity=600)
+        self.check: BackgroundSession | None = None
+        self.running: str | None = None
+        self.saved = False
+
+    def compose(self) -> ComposeResult:
+        yield Header(show_clock=False)
+        yield SafetyBar()
+        with Vertical(id="wizard"):
+            yield Static("", id="calibration-title", classes="title")
+            yield DataTable(id="steps", cursor_type="row", zebra_stripes=True)
+            yield Static("", id="instruction")
+            yield PlotView(id="calibration-plot")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        app = app_of(self)
+        assert app.participant is not None
+        pid = app.participant.id
+        stored = ""
+        path = app.layout.calibration_path(pid)
+        if path.exists():
+            try:
+                stored = f"stored calibration from {load_calibration(path).measured_at}; measuring again replaces it"
+            except CalibrationError as exc:
+                stored = f"[red]{exc}[/red]"
+        self.query_one("#calibration-title", Static).update(f"Calibration of {pid}. {stored or 'Not calibrated yet.'}")
+        table = self.query_one("#steps", DataTable)
+        table.add_column("#", key="n")
+        table.add_column("step", key="step")
+        table.add_column("result", key="result")
+        for number, step in enumerate(STEPS, 1):
+            table.add_row(str(number), step.title, "to do", key=step.key)
+        self.show_instruction()
+        self.set_interval(0.1, self.refresh_view)
+
+    # ------------------------------------------------------------------ drawing
+
+    def show_instruction(self) -> None:
+        step = STEPS[self.query_one("#steps", DataTable).cursor_row]
+        self.query_one("#instruction", Static).update(f"[b]{step.title}[/b]: {step.instruction}\nenter runs it, n the next step to do")
+
+    def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        self.show_instruction()
+
+    def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
+        self.action_run_selected()
+
+    def set_result(self, key: str, text: str) -> None:
+        self.results[key] = text
+        self.query_one("#steps", DataTable).update_cell(key, "result", text)
+
+    def refresh_view(self) -> None:
+        snap = (self.check.live if self.check is not None else self.live).snapshot()
+        armed_session = self.check is not None and not self.check.done
+        state = snap.state if (armed_session and snap.ticks) else None
+        note = f"running: {self.running}" if self.running else "vented: nothing moves except in the actuator check"
+        self.query_one(SafetyBar).show(state, note, snap.events if armed_session else ())
+        self.query_one("#calibration-plot", PlotView).plot(
+            [Series(snap.reference_deg[-500:], "·", "yellow"), Series(snap.angle_deg[-500:], "•", "bold cyan")],
+            (80.0, 160.0), key=(snap.ticks, id(snap)), unit="deg: • angle  · reference",
+        )
+
+    # ------------------------------------------------------------------ steps
+
+    def action_run_selected(self) -> None:
+        self.run_step(STEPS[self.query_one("#steps", DataTable).cursor_row].key)
+
+    def action_run_next(self) -> None:
+        for step in STEPS:
+            if step.key not in self.results or self.results[step.key].startswith(("failed", "to do")):
+                self.run_step(step.key)
+                return
+        self.notify("All steps are done.")
+
+    def run_step(self, key: str) -> None:
+        if self.running is not None:
+            self.notify(f"{self.running} is still running.", severity="warning")
+            return
+        if key == "save":
+            self.action_save()
+            return
+        if key == "check":
+            self.start_check()
+            return
+        if key == "rom" and self.draft.imu is None:
+            self.notify("Zero the IMU first (step 1).", severity="warning")
+            return
+        self.live = LiveBuffer(capacity=600)
+        self.running = dict((s.key, s.title) for s in STEPS)[key]
+        self.set_result(key, "recording…")
+        self.run_worker(self._measure(key), name=key, thread=True, exclusive=True, group="calibration")
+
+    def _measure(self, key: str) -> Callable[[], Any]:
+        """The headless step to run in a worker thread (the plant is connected for it, then closed)."""
+        app = app_of(self)
+        assert app.participant is not None
+        pid, device, seconds, live = app.participant.id, app.device, app.recording_s, self.live
+        draft = self.draft
+
+        def measure() -> Any:
+            with connected(app.registry, device, pid) as plant:
+                clock = device.clock(plant)
+                if key == "imu":
+                    return zero_imu(plant, seconds=seconds, clock=clock, live=live)
+                if key == "rom":
+                    assert draft.imu is not None
+                    return range_of_motion(plant, draft.imu.offset_deg, clock=clock, live=live)
+                return record_emg(plant, key, seconds=seconds, clock=clock, live=live)  # type: ignore[arg-type]
+
+        return measure
+
+    def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
+        """Every step's outcome, and every step's error, handled in this one place."""
+        worker = event.worker
+        if worker.group != "calibration" or event.state not in (WorkerState.SUCCESS, WorkerState.ERROR):
+            return
+        key = worker.name
+        self.running = None
+        if event.state is WorkerState.ERROR:
+            error = worker.error
+            message = str(error) if isinstance(error, CalibrationError) else describe_exception(error)  # type: ignore[arg-type]
+            self.set_result(key, f"failed: {message}")
+            self.notify(message, severity="error", timeout=8)
+            return
+        value = worker.result
+        if key == "imu":
+            self.draft.imu = value
+            self.set_result(key, f"offset {value.offset_deg:+.2f} deg (spread {value.spread_deg:.2f})")
+        elif key == "rom":
+            self.draft.rom = value
+            lo, hi = value.proposed_safe_range_deg
+            self.set_result(key, f"reached {value.min_deg:.0f}-{value.max_deg:.0f} deg: safe range {lo:.0f}-{hi:.0f}")
+        else:
+            self.draft.emg[key] = value
+            self.set_result(key, f"{value.shape[0] / 2000:.1f} s recorded")
+            if key == "mvc-flexion" or all(t in self.draft.emg for t in ("relax", "mvc-extension", "mvc-flexion")):
+                self._show_emg_levels()
+
+    def _show_emg_levels(self) -> None:
+        try:
+            emg = self.draft.emg_calibration()
+        except CalibrationError as exc:
+            self.notify(str(exc), severity="error", timeout=8)
+            return
+        self.set_result("relax", f"floor {emg.rest_floor_uv[0]:.1f} / {emg.rest_floor_uv[1]:.1f} uV (ext/flex)")
+        self.set_result("mvc-extension", f"MVC {emg.mvc_uv[0]:.0f} uV")
+        self.set_result("mvc-flexion", f"MVC {emg.mvc_uv[1]:.0f} uV")
+
+    def action_save(self) -> None:
+        app = app_of(self)
+        assert app.participant is not None
+        pid = app.participant.id
+        try:
+            calibration = self.draft.build()
+            save_calibration(calibration, app.layout.calibration_path(pid))
+            if self.draft.rom is not None:
+                app.open_participant(set_safe_range(app.layout, pid, self.draft.rom.proposed_safe_range_deg))
+        except (CalibrationError, ParticipantError, OSError) as exc:
+            self.set_result("save", f"failed: {exc}")
+            self.notify(str(exc), severity="error", timeout=8)
+            return
+        self.saved = True
+        lo, hi = app.participant.safe_range_deg
+        self.set_result("save", f"saved; safe range {lo:.0f}-{hi:.0f} deg")
+
+    def start_check(self) -> None:
+        app = app_of(self)
+        assert app.participant is not None
+        if not app.layout.calibration_path(app.participant.id).exists():
+            self.notify("Save a calibration first (w): the check runs with it.", severity="warning")
+            return
+        config = actuator_check_config(app.device.session_config(app.participant, app.data_dir))
+        self.check = BackgroundSession(config, app.registry, live=LiveBuffer(capacity=600))
+        app.track(self.check)
+        self.running = "actuator check"
+        self.set_result("check", "running…")
+        self.check.start()
+        self.set_interval(0.1, self._watch_check, name="watch-check")
+
+    def _watch_check(self) -> None:
+        check = self.check
+        if check is None or not check.done or self.running != "actuator check":
+            return
+        self.running = None
+        if check.error is not None:
+            self.set_result("check", f"failed: {check.error}")
+            self.notify(check.error, severity="error", timeout=8)
+        elif check.prepared is not None and check.result is not None:
+            passed, message, _ = judge_actuator_check(check.prepared.path)
+            if check.result.status == "stopped":
+                passed, message = False, "stopped before the end"
+            self.set_result("check", ("passed: " if passed else "failed: ") + message)
+        else:
+            self.set_result("check", "failed: cancelled before it started")
+
+    # ------------------------------------------------------------------ safety
+
+    def action_estop(self) -> None:
+        if self.check is not None and not self.check.done:
+            self.check.estop()
+            self.notify("E-stop: actuator vented.", severity="error")
+        else:
+            self.notify("E-stop: nothing is moving (the actuator is vented outside the actuator check).")
+
+    def action_rearm(self) -> None:
+        if self.check is not None and self.check.request_rearm():
+            self.notify("re-arm requested")
+
+    def action_stop(self) -> None:
+        if self.check is not None:
+            self.check.stop()
+
+    def end_all(self) -> None:
+        if self.check is not None:
+            self.check.end()
+
+    def action_leave(self) -> None:
+        if self.running is not None and self.running != "actuator check":
+            self.notify(f"Wait for {self.running} to finish.", severity="warning")
+            return
+        self.end_all()
+        app_of(self).go_home()

@@ -1,0 +1,113 @@
+"""Results of one session: RMSE and the rest of its summary, the error histogram, and earlier sessions.
+
+Reads the closed session file (:mod:`kneeclinic.history`, :mod:`kneeclinic.store.reader`);
+the comparison lists the participant's other sessions, marking the ones with the same
+protocol and mode, which are the fair comparisons.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Vertical
+from textual.screen import Screen
+from textual.widgets import DataTable, Footer, Header, Static
+
+from kneeclinic.history import error_histogram, list_sessions, read_session_entry, tracking_errors_deg
+from kneeclinic.store.reader import SessionFileError
+from kneeclinic.tui.base import app_of
+from kneeclinic.tui.widgets import render_histogram
+
+
+def _fmt(value: float, digits: int = 2) -> str:
+    return f"{value:.{digits}f}" if math.isfinite(value) else "-"
+
+
+class ResultsScreen(Screen[None]):
+    """One session's figures, its error histogram, and the participant's earlier sessions."""
+
+    BINDINGS = [
+        Binding("escape", "back", "Back", id="back"),
+        Binding("6", "app.goto('therapy')", "New session", id="new-session"),
+    ]
+    DEFAULT_CSS = """
+    ResultsScreen #results { padding: 0 1; }
+    ResultsScreen #summary { height: auto; }
+    ResultsScreen #histogram { height: auto; }
+    ResultsScreen #earlier { height: 1fr; }
+    """
+
+    def __init__(self, path: Path | None) -> None:
+        super().__init__()
+        self.path = path
+
+    def compose(self) -> ComposeResult:
+        yield Header(show_clock=False)
+        with Vertical(id="results"):
+            yield Static("", id="summary")
+            yield Static("", id="histogram")
+            yield Static("Earlier sessions of this participant (* = same protocol and mode):", classes="muted")
+            yield DataTable(id="earlier", cursor_type="row", zebra_stripes=True)
+        yield Footer()
+
+    def on_mount(self) -> None:
+        app = app_of(self)
+        summary = self.query_one("#summary", Static)
+        path = self.path
+        if path is None and app.participant is not None:
+            entries, _ = list_sessions(app.layout, app.participant.id)
+            path = entries[-1].path if entries else None
+        if path is None:
+            summary.update("No session yet: run one from the therapy screen (6).")
+            return
+        try:
+            entry = read_session_entry(path)
+            errors = tracking_errors_deg(path)
+        except (SessionFileError, OSError, KeyError) as exc:
+            summary.update(f"[red]cannot read {app.rel(path)}: {exc}[/red]")
+            return
+        abs_err = abs(errors)
+        summary.update("\n".join([
+            f"[b]{app.rel(path)}[/b]",
+            f"{entry.controller} · model {entry.model} · {entry.mode} · {entry.protocol} · {entry.status}, "
+            f"{entry.duration_s:.0f} s, events {entry.safety_events}",
+            f"[b]RMSE {_fmt(entry.rmse_deg)} deg[/b]   mean |error| {_fmt(float(abs_err.mean()) if abs_err.size else math.nan)}"
+            f"   p95 |error| {_fmt(float(_percentile(abs_err, 95)))}   max {_fmt(float(abs_err.max()) if abs_err.size else math.nan)}",
+        ]))
+        edges, counts = error_histogram(errors, bin_deg=1.0, limit_deg=6.0)
+        hist = render_histogram(edges, counts, height=4)
+        hist.append("\nerror = angle - reference (deg), over the armed ticks", style="dim")
+        self.query_one("#histogram", Static).update(hist)
+        table = self.query_one("#earlier", DataTable)
+        table.add_columns("", "started", "mode", "controller", "model", "protocol", "s", "RMSE")
+        shown_model = {"personalized": "own", "non-personalized": "other", "none": "-"}
+        participant = path.parent.parent.name
+        entries, problems = list_sessions(app.layout, participant) if path.parent.name == "sessions" else ([], [])
+        for other in entries:
+            same = other.protocol == entry.protocol and other.mode == entry.mode
+            mark = "this" if other.path == path else ("*" if same else "")
+            table.add_row(mark, other.started_at[5:16].replace("T", " "), other.mode, other.controller,
+                          shown_model.get(other.model, other.model), other.protocol, f"{other.duration_s:.0f}",
+                          _fmt(other.rmse_deg), key=str(other.path))
+        if any(e.path == path for e in entries):
+            table.move_cursor(row=table.get_row_index(str(path)))
+        for problem in problems:
+            self.notify(problem, severity="warning")
+
+    def on_data_table_row_selected(self, event: DataTable.RowSelected) -> None:
+        """enter on an earlier session shows its results."""
+        chosen = Path(str(event.row_key.value))
+        if chosen != self.path:
+            self.app.push_screen(ResultsScreen(chosen))
+
+    def action_back(self) -> None:
+        self.app.pop_screen()
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else math.nan
