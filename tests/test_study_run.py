@@ -142,3 +142,53 @@ def test_killing_a_batch_midway_and_rerunning_completes_with_identical_results(s
     assert record["complete"] is True
     assert not list(out.rglob("*.partial.h5"))
     assert without_timings(_summary(out)) == without_timings(_summary(smoke_run))
+
+
+FAILING_STUDY = """
+[study]
+name = "failing"
+
+[[participants]]
+id = "P2"
+plant = { name = "simulated-leg", participant = "P2" }
+
+[collection]
+groups = 2
+duration_s = 8
+
+[training]
+emg = [true]
+overrides = { lifted_dim = 8, hidden = [8], max_epochs = 2, delta_candidates = [] }
+
+[[evaluations]]
+name = "broken"
+controller = "kmpc"
+model = "personalized"
+modes = ["passive"]
+duration_s = 2
+options = { preset = "fastest" }
+
+[[evaluations]]
+name = "pid"
+controller = "pid"
+modes = ["passive"]
+duration_s = 2
+"""
+
+
+def test_a_failing_job_is_reported_and_the_rest_of_the_study_still_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from kneeclinic.cli.main import main
+
+    study = tmp_path / "failing.toml"
+    study.write_text(FAILING_STUDY)
+    out = tmp_path / "out"
+    assert main(["batch", str(study), "--out", str(out), "--json"]) == 1
+    record = json.loads(capsys.readouterr().out)
+    assert record["complete"] is False
+    assert list(record["failed"]) == ["evaluate:P2:broken"]
+    assert "kmpc: unknown preset 'fastest'" in record["failed"]["evaluate:P2:broken"]
+    summary = _summary(out)
+    assert [r["evaluation"] for r in summary["runs"]] == ["pid"]
+    assert summary["failures"][0]["job"] == "evaluate:P2:broken"
+    report = (out / "report.md").read_text()
+    assert "**This study is incomplete**" in report and "kmpc: unknown preset 'fastest'" in report
