@@ -98,3 +98,80 @@ async def test_a_plugin_error_is_a_message_not_a_crash(data_dir: Path, registry)
         assert "could not run" in screen.message and "needs a Koopman model" in screen.message
         assert app.is_running
     assert not list(data_dir.rglob("*.h5"))  # nothing was written
+
+
+async def test_collection_estop_rearm_stop_and_no_navigation_while_it_runs(
+    monkeypatch: pytest.MonkeyPatch, data_dir: Path, registry
+) -> None:
+    from kneeclinic.collection_plan import CollectionPlan
+    from kneeclinic.device import DeviceSettings
+    from kneeclinic.tui.collection import CollectionScreen
+    from tests.clinic_data import calibrate, participant
+
+    participant(data_dir, "C1")
+    calibrate(registry, data_dir, "C1")
+    app = KneeClinicApp(
+        data_dir=data_dir, registry=registry, device=DeviceSettings(speed=5.0), port_lister=lambda: [],
+        collection_plan=CollectionPlan(groups=2, duration_s=60.0, rest_s=30.0),
+    )
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("enter")  # open C1
+        await pilot.press("4")
+        screen = app.screen
+        assert isinstance(screen, CollectionScreen)
+        await pilot.press("g")
+        await wait_for(lambda: screen.run.progress.session is not None
+                       and screen.run.progress.session.live.snapshot().ticks > 50)
+        session = screen.run.progress.session
+        await pilot.press("6")  # refused: something moves
+        assert app.screen is screen
+        await pilot.press("space")
+        await wait_for(lambda: session.live.snapshot().state is SafetyState.SAFE)
+        for _ in range(40):  # re-arm: refused while the vented leg is still out of range
+            await pilot.press("r")
+            await asyncio.sleep(0.25)
+            if session.live.snapshot().state is SafetyState.ARMED:
+                break
+        assert session.live.snapshot().state is SafetyState.ARMED
+        await pilot.press("s")
+        await wait_for(lambda: screen.run.finished.is_set())
+        await pilot.pause(0.2)
+        assert screen.run.progress.status == "stopped"
+        assert "stopped" in str(screen.query_one("#collection-status").render())
+    (path,) = (data_dir / "participants" / "C1" / "sessions").glob("*.h5")
+    with SessionFile.open(path) as stored:
+        assert stored.completed and stored.summary["status"] == "stopped"
+        assert [e.kind for e in stored.events] == ["estop", "rearmed"]
+
+
+async def test_device_screen_connects_a_vented_live_view(data_dir: Path, registry) -> None:
+    from kneeclinic.tui.device import DeviceScreen
+
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, port_lister=lambda: [])
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("2")
+        screen = app.screen
+        assert isinstance(screen, DeviceScreen)
+        await pilot.press("c")
+        await wait_for(lambda: screen.monitor is not None and screen.monitor.live.snapshot().ticks > 10)
+        await pilot.pause(0.2)
+        assert "connected" in str(screen.query_one("#device-status").render())
+        assert "angle" in str(screen.query_one("#sensors").render())
+        assert (screen.monitor.live.snapshot().duty == 0.0).all()  # nothing is commanded
+        await pilot.press("c")
+        await wait_for(lambda: not screen.monitor.running)
+        await pilot.pause(0.2)
+        assert "disconnected" in str(screen.query_one("#device-status").render())
+    assert not list(data_dir.rglob("*.h5"))  # the monitor records nothing
+
+
+async def test_the_command_palette_follows_the_screen(data_dir: Path, registry) -> None:
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0)
+    async with app.run_test(size=(80, 24)) as pilot:
+        titles = [c.title for c in app.get_system_commands(app.screen)]
+        assert "1 Participants: list, create, open" in titles and "New participant (n)" in titles
+        await pilot.press("d")
+        await wait_for(lambda: app.screen.session is not None)
+        titles = [c.title for c in app.get_system_commands(app.screen)]
+        assert "E-STOP (space)" in titles and "Re-arm (r)" in titles
+        await pilot.press("ctrl+q")

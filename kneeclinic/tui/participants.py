@@ -26,13 +26,15 @@ from kneeclinic.participants import (
 )
 from kneeclinic.tui.base import FormInput, app_of
 
-WELCOME = """\
-[b]kneeclinic[/b] guides one participant through calibration, PID data collection,
-personalized Koopman model training and KMPC therapy on the soft knee exoskeleton.
-[b]Where to begin:[/b] press [b]n[/b] to register a participant, open it with [b]enter[/b],
-then follow the steps [b]2[/b] device, [b]3[/b] calibration, [b]4[/b] collection, [b]5[/b] training,
-[b]6[/b] therapy, [b]7[/b] results. [b]d[/b]: a 30 s demo session on simulated participant P1.
-[b]space[/b] is the E-stop on every screen that moves the knee. [b]F1[/b] help, [b]ctrl+p[/b] commands."""
+WELCOME = (
+    "[b]kneeclinic[/b] guides one participant through calibration, PID data collection, personalized "
+    "Koopman model training and KMPC therapy on the soft knee exoskeleton.\n"
+    "[b]Where to begin:[/b] press [b]n[/b] to register a participant and [b]enter[/b] to open one, then follow "
+    "the steps: [b]2[/b] device, [b]3[/b] calibration, [b]4[/b] collection, [b]5[/b] training, [b]6[/b] therapy, "
+    "[b]7[/b] results. [b]d[/b] runs a 30 s demo session on simulated participant P1.\n"
+    "[b]space[/b] is the E-stop on every screen that moves the knee. [b]F1[/b] help, [b]ctrl+p[/b] commands, "
+    "[b]ctrl+q[/b] quits."
+)
 
 
 class ParticipantsScreen(Screen[None]):
