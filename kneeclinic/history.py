@@ -57,11 +57,12 @@ class SessionEntry:
 
     @property
     def is_collection(self) -> bool:
-        """A closed data-collection session (the PID with no model) that ran for at least 1 s."""
-        return (
-            self.controller == COLLECTION_CONTROLLER and self.model in ("none", "")
-            and self.status != "unclosed" and self.duration_s >= 1.0
-        )
+        """A data-collection session (the PID, no model) that ran to its planned end.
+
+        A group stopped part-way or ended by a fault stays listed, and can be chosen for
+        training by hand, but is not chosen by default.
+        """
+        return self.controller == COLLECTION_CONTROLLER and self.model in ("none", "") and self.status == "completed"
 
 
 def _number(value: Any) -> float:

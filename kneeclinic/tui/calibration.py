@@ -131,7 +131,7 @@ class CalibrationScreen(Screen[None]):
 
     def set_result(self, key: str, text: str) -> None:
         self.results[key] = text
-        self.query_one("#steps", DataTable).update_cell(key, "result", text)
+        self.query_one("#steps", DataTable).update_cell(key, "result", text, update_width=True)
 
     def refresh_view(self) -> None:
         snap = (self.check.live if self.check is not None else self.live).snapshot()

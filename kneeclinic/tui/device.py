@@ -174,6 +174,9 @@ class DeviceScreen(Screen[None]):
             self.monitor.stop()
 
     def action_leave(self) -> None:
+        """Back to the participants screen, keeping the form's settings (refused while they are invalid)."""
+        if not self.action_apply():
+            return
         self.end_all()
         app_of(self).go_home()
 
