@@ -116,7 +116,7 @@ async def test_whole_workflow_on_the_simulated_leg(data_dir: Path, registry: Plu
         await wait_for(lambda: live.session is not None and live.session.closed.is_set())
         await pilot.pause(0.3)
         assert live.session.error is None, live.session.error
-        assert "saved participants/A01/sessions/" in live.message
+        assert "Saved participants/A01/sessions/" in live.message
 
         # 6. its results
         await pilot.press("enter")

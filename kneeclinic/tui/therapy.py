@@ -247,8 +247,8 @@ class LiveSessionScreen(Screen[None]):
         result = session.result
         app.last_session = session.prepared.path
         self.message = (
-            f"{result.status}: RMSE {result.rmse_deg:.2f} deg over {result.duration_s:.0f} s; "
-            f"saved {app.rel(session.prepared.path)}. enter: results"
+            f"{result.status}: RMSE {result.rmse_deg:.2f} deg over {result.duration_s:.0f} s. enter: results. "
+            f"Saved {app.rel(session.prepared.path)}"
         )
 
     # ------------------------------------------------------------------ actions

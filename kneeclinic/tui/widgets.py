@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from rich.console import RenderableType
 from rich.text import Text
+from textual.strip import Strip
 from textual.widget import Widget
 
 from kneeclinic.safety import SafetyEvent, SafetyState
@@ -103,14 +104,21 @@ class LiveText(Widget):
         return self._content
 
 
-class PlotView(LiveText):
-    """A character chart that redraws only when what it shows changed."""
+class PlotView(Widget):
+    """A character chart that redraws only when what it shows changed.
+
+    It draws through Textual's line API: each row is a ready :class:`~textual.strip.Strip`
+    of a few segments, so a redraw skips markup and wrapping, and costs the UI thread
+    (and so the control loop waiting for the GIL) as little as a full-width plot can.
+    """
 
     DEFAULT_CSS = "PlotView { height: 1fr; min-height: 4; }"
 
     def __init__(self, *, id: str | None = None, classes: str | None = None) -> None:
-        super().__init__("", id=id, classes=classes)
+        super().__init__(id=id, classes=classes)
         self._key: tuple[object, ...] | None = None
+        self._strips: list[Strip] = []
+        self._text = Text()
 
     def plot(self, series: Sequence[Series], y_range: tuple[float, float], *, key: object = None, unit: str = "") -> None:
         """Draw ``series``; ``key`` identifies the data (a tick count), so an unchanged plot is not redrawn."""
@@ -122,7 +130,22 @@ class PlotView(LiveText):
             return
         self._key = whole_key
         rows = height - 1 if unit else height
-        self.set(render_plot(series, width, rows, y_range, unit=unit))
+        self._text = render_plot(series, width, rows, y_range, unit=unit)
+        console = self.app.console
+        self._strips = [
+            Strip(list(line.render(console)), line.cell_len) for line in self._text.split("\n", allow_blank=True)
+        ]
+        self.refresh()
+
+    @property
+    def content(self) -> Text:
+        """What the plot shows, as text (for tests)."""
+        return self._text
+
+    def render_line(self, y: int) -> Strip:
+        if y < len(self._strips):
+            return self._strips[y].extend_cell_length(self.content_size.width)
+        return Strip.blank(self.content_size.width)
 
 
 def level_bar(value: float, width: int = 20, *, full: float = 1.0) -> str:
