@@ -270,3 +270,37 @@ def test_the_overview_says_what_to_do_next(registry: PluginRegistry, data_dir: P
     assert info.n_collection == 2 and info.next_step().startswith("train")
     with SessionFile.open(info.sessions[0].path) as session:
         assert session.metadata["calibration"]["source"].endswith("calibration.json")
+
+
+# ---------------------------------------------------------------- training job
+
+
+def test_a_training_job_trains_both_models_saves_one_and_cancels(registry: PluginRegistry, data_dir: Path) -> None:
+    from kneeclinic.koopman.presets import preset
+    from kneeclinic.training_job import TrainingJob
+    from tests.clinic_data import pid_sessions
+
+    record = create_participant(DataLayout(data_dir), "A01")
+    calibrate(registry, data_dir, "A01")
+    paths = pid_sessions(registry, data_dir, record, seconds=6.0)
+    tiny = preset("paper").replace(max_epochs=2, lifted_dim=6, hidden=(8,), batch_size=32, warmup_steps=5)
+    job = TrainingJob(paths, [tiny, tiny.replace(emg=False)], participant="A01", threads=1)
+    job.run()
+    assert job.error is None and not job.cancelled and job.fraction_done() == 1.0
+    assert [len(h) for h in job.history] == [2, 2]
+    assert all(len(r.val_rmse_deg_by_step) == tiny.horizon for r in job.results if r is not None)
+    path = new_model_path(DataLayout(data_dir), "A01", tiny.name, True)
+    job.save(0, path)
+    (listed,) = list_models(DataLayout(data_dir), "A01")[0]
+    assert listed.path == path and listed.emg and listed.participant == "A01"
+
+    cancelled = TrainingJob(paths, [tiny], participant="A01", threads=1)
+    cancelled.cancel()
+    cancelled.run()
+    assert cancelled.cancelled and cancelled.results == [None] and cancelled.error is None
+    with pytest.raises(ValueError, match="not been trained"):
+        cancelled.save(0, data_dir / "x.h5")
+
+    failing = TrainingJob(paths[:1], [tiny], participant="A01")
+    failing.run()
+    assert failing.error is not None and "at least 2 session files" in failing.error
