@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+from datetime import datetime, timezone
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from kneeclinic.jsonio import write_json_atomic
 from kneeclinic.study.summary import build_summary
 
 MARKER = "study.json"
+RUN_LOG = "batch-runs.json"
+"""One entry per ``batch`` run into the folder: when, how long, with how many jobs, what it did."""
 
 
 @dataclass
@@ -84,6 +87,23 @@ def _claim(study: Study, out: Path) -> None:
         write_json_atomic({"name": study.name, "file": str(study.path), "sha256": study.digest}, marker)
 
 
+def _log_run(out: Path, started_at: str, jobs: int, outcome: ScheduleOutcome) -> list[dict[str, Any]]:
+    """Append this run to the folder's run log and return the whole log."""
+    path = out / RUN_LOG
+    try:
+        runs = json.loads(path.read_text(encoding="utf-8")) if path.exists() else []
+    except (OSError, json.JSONDecodeError):
+        runs = []  # a damaged log is history, not results: start it again
+    if not isinstance(runs, list):
+        runs = []
+    runs.append({
+        "started_at": started_at, "wall_s": outcome.wall_s, "jobs": jobs, "jobs_done": len(outcome.done),
+        "failed": len(outcome.failed), "skipped": len(outcome.skipped),
+    })
+    write_json_atomic(runs, path)
+    return runs
+
+
 def run_study(
     study: Study,
     out: Path,
@@ -105,6 +125,7 @@ def run_study(
     out.mkdir(parents=True, exist_ok=True)
     with _locked(out):
         _claim(study, out)
+        started_at = datetime.now(timezone.utc).astimezone().isoformat(timespec="seconds")
         outcome = run_plan(
             plan,
             out,
@@ -114,7 +135,8 @@ def run_study(
             progress=progress,
             stop_requested=stop_requested,
         )
-        summary = build_summary(plan, out, outcome)
+        batch_runs = _log_run(out, started_at, jobs, outcome)
+        summary = build_summary(plan, out, outcome, batch_runs)
         summary_path = out / "summary.json"
         write_json_atomic(summary, summary_path)
         report_path = None

@@ -22,7 +22,9 @@ from kneeclinic.store.reader import SessionFile, SessionFileError, summarise
 from kneeclinic.study.plan import SessionTask, StudyPlan, protocol_label
 from kneeclinic.study.scheduler import ScheduleOutcome
 
-TIMING_KEYS: frozenset[str] = frozenset({"tick_ms_p50", "tick_ms_p99", "train_seconds", "wall_s", "generated_at"})
+TIMING_KEYS: frozenset[str] = frozenset(
+    {"tick_ms_p50", "tick_ms_p99", "train_seconds", "wall_s", "generated_at", "batch_runs"}
+)
 
 
 def run_entry(task: SessionTask, out: Path) -> dict[str, Any] | None:
@@ -99,8 +101,10 @@ def collection_entries(plan: StudyPlan, out: Path) -> list[dict[str, Any]]:
     return entries
 
 
-def build_summary(plan: StudyPlan, out: Path, outcome: ScheduleOutcome | None = None) -> dict[str, Any]:
-    """The whole ``summary.json`` object for the study in ``out``."""
+def build_summary(
+    plan: StudyPlan, out: Path, outcome: ScheduleOutcome | None = None, batch_runs: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """The whole ``summary.json`` object for the study in ``out`` (``batch_runs``: the folder's run log)."""
     from datetime import datetime, timezone
 
     runs = [entry for task in plan.evaluation_sessions() if (entry := run_entry(task, out)) is not None]
@@ -130,6 +134,8 @@ def build_summary(plan: StudyPlan, out: Path, outcome: ScheduleOutcome | None = 
         summary["failures"] = [{"job": key, "error": message} for key, message in outcome.failed.items()]
         summary["skipped"] = [{"job": key, "reason": reason} for key, reason in outcome.skipped.items()]
         summary["wall_s"] = outcome.wall_s
+    if batch_runs is not None:
+        summary["batch_runs"] = batch_runs
     return summary
 
 
