@@ -358,3 +358,59 @@ def test_bad_model_files_are_refused(tiny_model, tmp_path: Path, damage: str, me
     with pytest.raises(ModelFileError, match=message) as info:
         load_model(path)
     assert isinstance(info.value, ValueError) and str(path) in str(info.value)
+
+
+# ----------------------------------------------------------- nested EMG models
+
+
+def test_a_warm_started_emg_network_predicts_exactly_what_its_no_emg_model_does() -> None:
+    from kneeclinic.koopman.evaluation import predicted_angles_deg
+    from kneeclinic.koopman.training import warm_start
+
+    sessions = _linear_sessions(3, 300, seed=2)
+    no_spec, emg_spec = FeatureSpec(horizon=8, delta=2, emg=False), FeatureSpec(horizon=8, delta=2, emg=True)
+    config = TINY.replace(delta=2)
+    base = train_network(config.replace(emg=False), no_spec, make_windows(sessions, no_spec, indices=[0, 1]),
+                         make_windows(sessions, no_spec, indices=[2]), threads=1).model
+    net = build_network(config, emg_spec, make_windows(sessions, emg_spec, indices=[0, 1]))
+    warm_start(net, base)
+    started = to_inference(net, emg_spec)
+    assert np.all(started.B[:, 1:] == 0)
+    val_emg, val_no = make_windows(sessions, emg_spec, indices=[2]), make_windows(sessions, no_spec, indices=[2])
+    # the EMG windows start delta ticks later in each session: compare the windows both have
+    emg_starts = set(zip(val_emg.session.tolist(), val_emg.start.tolist()))
+    val_no = val_no.subset(np.array([(a, b) in emg_starts for a, b in zip(val_no.session.tolist(), val_no.start.tolist())]))
+    assert val_no.count == val_emg.count
+    np.testing.assert_allclose(predicted_angles_deg(started, val_emg), predicted_angles_deg(base, val_no), atol=1e-4)
+    with pytest.raises(ValueError, match="cannot warm-start"):
+        warm_start(build_network(config.replace(hidden=(8,)), emg_spec, val_emg), base)
+
+
+def test_nested_training_is_never_worse_on_validation_than_its_start() -> None:
+    sessions = _linear_sessions(3, 300, seed=3)
+    no_spec, emg_spec = FeatureSpec(horizon=8, delta=2, emg=False), FeatureSpec(horizon=8, delta=2, emg=True)
+    config = TINY.replace(delta=2, max_epochs=3, fine_tune_factor=50.0)  # a step size that can only hurt
+    no = train_network(config.replace(emg=False), no_spec, make_windows(sessions, no_spec, indices=[0, 1]),
+                       make_windows(sessions, no_spec, indices=[2]), threads=1)
+    nested = train_network(config, emg_spec, make_windows(sessions, emg_spec, indices=[0, 1]),
+                           make_windows(sessions, emg_spec, indices=[2]), threads=1, init=no.model)
+    assert np.mean(nested.val_rmse_deg_by_step) <= np.mean(no.val_rmse_deg_by_step) + 1e-4
+    # the known system's EMG input really helps once the EMG columns may move
+    helped = train_network(TINY.replace(delta=2, max_epochs=25), emg_spec, make_windows(sessions, emg_spec, indices=[0, 1]),
+                           make_windows(sessions, emg_spec, indices=[2]), threads=1, init=no.model)
+    assert helped.val_rmse_deg_by_step[-1] < no.val_rmse_deg_by_step[-1]
+    assert np.abs(helped.model.B[:, 1:]).max() > 0
+
+
+def test_the_nested_preset_trains_the_no_emg_model_first_and_records_it(real_sessions: dict[str, Path]) -> None:
+    from kneeclinic.koopman.model_file import model_identity
+
+    config = preset("nested").replace(lifted_dim=8, hidden=(8,), max_epochs=2, patience=5, delta_candidates=())
+    from kneeclinic.koopman.pipeline import train_from_sessions
+
+    paths = [real_sessions["p1_passive"], real_sessions["p1_active"]]
+    trained = train_from_sessions(paths, config, threads=1)
+    assert trained.base is not None and trained.base.config.emg is False
+    assert trained.model.info["init"]["identity"] == model_identity(trained.base.model)
+    given = train_from_sessions(paths, config, threads=1, init=trained.base.model)
+    assert given.base is None and given.model.info["init"] == trained.model.info["init"]

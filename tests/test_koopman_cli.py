@@ -47,6 +47,18 @@ def test_train_json_writes_a_model(sessions: list[Path], tmp_path: Path, capsys:
     assert load_model(out).emg is False
 
 
+def test_train_init_nests_the_emg_model_in_a_no_emg_model(sessions: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = tmp_path / "no-emg.h5"
+    common = [*map(str, sessions), "--preset", "paper", "--epochs", "2", "--threads", "1", "--json"]
+    assert main(["train", *common, "--out", str(base), "--no-emg"]) == 0
+    base_identity = json.loads(capsys.readouterr().out)["identity"]
+    assert main(["train", *common, "--out", str(tmp_path / "emg.h5"), "--init", str(base)]) == 0
+    capsys.readouterr()
+    assert load_model(tmp_path / "emg.h5").info["init"]["identity"] == base_identity
+    assert main(["train", *common, "--out", str(tmp_path / "x.h5"), "--init", str(tmp_path / "missing.h5")]) == 2
+    assert "missing.h5" in capsys.readouterr().err
+
+
 def test_train_progress_without_json(sessions: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "m.h5"
     assert main(["train", *map(str, sessions), "--out", str(out), "--preset", "paper", "--epochs", "2", "--threads", "1"]) == 0

@@ -63,7 +63,9 @@ def test_smoke_study_writes_every_file_and_a_complete_summary(smoke_run: Path) -
     assert {r["model_participant"] for r in summary["runs"] if r["model"] == "non-personalized"} == {"D0"}
     assert all(r["model_participant"] == r["participant"] for r in summary["runs"] if r["model"] == "personalized")
 
-    assert len(summary["models"]) == 5  # P1, P4 with and without EMG; D0 with EMG
+    # P1, P4 and D0, each with and without EMG: the nested preset starts every EMG model
+    # from its participant's no-EMG model, so D0 has both too
+    assert {(m["participant"], m["emg"]) for m in summary["models"]} == {(p, e) for p in ("P1", "P4", "D0") for e in (True, False)}
     for model in summary["models"]:
         assert MODEL_KEYS <= set(model)
         assert len(model["val_rmse_deg_by_step"]) == 16

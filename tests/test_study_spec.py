@@ -67,6 +67,15 @@ def test_spec_example_parses_into_the_papers_plan() -> None:
     assert plan.depends_on(evaluation) == ("train:P1:emg",)
 
 
+def test_a_nested_preset_trains_each_no_emg_model_before_its_emg_model() -> None:
+    plan = make_plan(_parse(SPEC_EXAMPLE.replace('preset = "paper"', 'preset = "nested"')))
+    keys = {t.key: t for t in plan.trainings}
+    assert set(keys) == {"train:P1:emg", "train:P1:no-emg", "train:D0:emg", "train:D0:no-emg"}
+    assert plan.depends_on(keys["train:D0:emg"]) == ("collect:D0", "train:D0:no-emg")
+    assert keys["train:P1:emg"].init == keys["train:P1:no-emg"].file
+    assert keys["train:P1:no-emg"].init is None and plan.depends_on(keys["train:P1:no-emg"]) == ("collect:P1",)
+
+
 def test_seeds_are_stable_and_matched_across_compared_evaluations() -> None:
     text = SPEC_EXAMPLE + """
 [[evaluations]]

@@ -33,6 +33,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help=f"training configuration (default: {DEFAULT_PRESET}; 'paper' is the paper's method)",
     )
     parser.add_argument("--no-emg", action="store_true", help="train without the EMG input (the ablation)")
+    parser.add_argument(
+        "--init", type=Path, metavar="MODEL_FILE",
+        help="start from this model (the participant's no-EMG model): the EMG model is then nested in it",
+    )
     parser.add_argument("--epochs", type=int, help="maximum epochs (default: the preset's)")
     parser.add_argument("--seed", type=int, default=0, help="seed for the split, initialisation and batches")
     parser.add_argument("--participant", help="refuse sessions of any other participant (default: the first file's)")
@@ -58,11 +62,17 @@ def run(args: argparse.Namespace) -> int:
     config = preset(args.preset).replace(emg=not args.no_emg, seed=args.seed)
     if args.epochs is not None:
         config = config.replace(max_epochs=args.epochs)
+    init = None
+    if args.init is not None:
+        from kneeclinic.koopman.model_file import load_model
+
+        init = load_model(args.init)
     cancel = threading.Event()
     progress, finish = (None, lambda: None) if args.json else _progress_display(config.max_epochs, config.horizon)
     try:
         trained = train_from_sessions(
-            args.sessions, config, participant=args.participant, progress=progress, cancel=cancel, threads=args.threads
+            args.sessions, config, participant=args.participant, progress=progress, cancel=cancel, threads=args.threads,
+            init=init,
         )
     except TrainingCancelled as exc:
         print(f"kneeclinic: {exc}; no model written", file=sys.stderr)

@@ -27,6 +27,7 @@ from kneeclinic.koopman.dataset import FeatureSpec, SessionData, load_sessions, 
 from kneeclinic.koopman.edmd import EdmdcModel, fit_edmdc
 from kneeclinic.koopman.evaluation import example_trajectories, rmse_by_step
 from kneeclinic.koopman.inference import KoopmanModel
+from kneeclinic.koopman.model_file import model_identity
 from kneeclinic.koopman.presets import TrainingConfig
 
 if TYPE_CHECKING:
@@ -52,6 +53,8 @@ class TrainedModel:
     delta_scores: dict[int, float] = field(default_factory=dict)
     history: list[EpochReport] = field(default_factory=list)
     examples: list[dict[str, Any]] = field(default_factory=list)
+    base: TrainedModel | None = None
+    """For a nested EMG model trained from scratch: the no-EMG model it started from."""
 
     def summary(self) -> dict[str, Any]:
         """The keys of a ``summary.json`` model, and what else a clinician or a study needs."""
@@ -113,9 +116,21 @@ def train_from_sessions(
     progress: ProgressCallback | None = None,
     cancel: threading.Event | None = None,
     threads: int | None = None,
+    init: KoopmanModel | None = None,
 ) -> TrainedModel:
-    """Train one participant's model from their session files (see the module docstring)."""
+    """Train one participant's model from their session files (see the module docstring).
+
+    ``init``: a trained model to start from (the participant's no-EMG model, so that the
+    EMG model is nested in it; see :func:`~kneeclinic.koopman.training.warm_start`).
+    """
     from kneeclinic.koopman.training import train_network  # torch only from here
+
+    base: TrainedModel | None = None
+    if config.emg and config.nested and init is None:
+        base = train_from_sessions(
+            paths, config.replace(emg=False), participant=participant, progress=progress, cancel=cancel, threads=threads
+        )
+        init = base.model
 
     spec0 = config.feature_spec(max([config.delta, *config.delta_candidates]) if config.emg else config.delta)
     sessions = load_sessions(paths, participant=participant, spec=spec0)
@@ -127,7 +142,7 @@ def train_from_sessions(
     spec = config.feature_spec(delta)
     train_w = make_windows(sessions, spec, stride=config.window_stride, indices=train_idx)
     val_w = make_windows(sessions, spec, indices=val_idx)
-    outcome = train_network(config, spec, train_w, val_w, progress=progress, cancel=cancel, threads=threads)
+    outcome = train_network(config, spec, train_w, val_w, progress=progress, cancel=cancel, threads=threads, init=init)
     by_step = rmse_by_step(outcome.model, val_w)
     edmd = fit_edmdc_on(sessions, spec, train_idx)
     edmd_by_step = rmse_by_step(edmd, val_w)
@@ -150,6 +165,8 @@ def train_from_sessions(
             "delta_scores": {str(k): v for k, v in scores.items()},
         },
     }
+    if init is not None:
+        info["init"] = {"identity": model_identity(init), "participant": init.info.get("participant")}
     try:
         import torch
 
@@ -183,6 +200,7 @@ def train_from_sessions(
         delta_scores=scores,
         history=outcome.history,
         examples=[e.to_dict() for e in example_trajectories(model, val_w)],
+        base=base,
     )
 
 

@@ -55,6 +55,12 @@ class TrainingConfig:
     val_fraction: float = 0.2
     seed: int = 0
     emg: bool = True
+    nested: bool = False
+    """EMG models only: start from the participant's no-EMG model, trained first on the same
+    split (or given), with the EMG columns of B at zero, so that the EMG model is the no-EMG
+    model plus what the EMG input adds (the ablation compares nested models)."""
+    fine_tune_factor: float = 0.3
+    """The Noam factor when starting from a trained model: smaller steps keep what it learnt."""
 
     def __post_init__(self) -> None:
         if self.lifted_dim < 2:
@@ -66,6 +72,8 @@ class TrainingConfig:
         for name in ("horizon", "batch_size", "max_epochs", "patience", "window_stride", "warmup_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} {getattr(self, name)} must be at least 1")
+        if not self.fine_tune_factor > 0:
+            raise ValueError(f"fine_tune_factor {self.fine_tune_factor} must be positive")
         if self.state_weight < 0:
             raise ValueError(f"state_weight {self.state_weight} must not be negative")
         if any(h < 1 for h in self.hidden):
@@ -120,6 +128,8 @@ PRESETS: dict[str, TrainingConfig] = {
         delta_candidates=(10, 13, 16, 20),
     ),
 }
+# `personal`, with each EMG model started from the participant's no-EMG model (nested).
+PRESETS["nested"] = PRESETS["personal"].replace(name="nested", nested=True)
 
 DEFAULT_PRESET: str = "personal"
 """The preset ``kneeclinic train`` uses without ``--preset`` (chosen from docs/koopman.md)."""

@@ -124,6 +124,34 @@ def build_network(config: TrainingConfig, spec: FeatureSpec, train: Windows) -> 
     )
 
 
+def warm_start(net: KoopmanNetwork, model: KoopmanModel) -> None:
+    """Start ``net`` from a trained model with the same encoder: its preprocessing, encoder and A,
+    and B for the inputs it has (the duty); the further inputs' columns (EMG) start at zero.
+
+    Trained so, an EMG model starts out predicting exactly what the no-EMG model does: the
+    two are nested, and the ablation measures what the EMG input adds to the same model.
+    """
+    layers = net.linear_layers()
+    shapes = [tuple(layer.weight.shape) for layer in layers]
+    given = [tuple(np.shape(w)) for w, _ in model.layers]
+    if shapes != given or tuple(net.A.shape) != model.A.shape:
+        raise ValueError(f"cannot warm-start: encoder layers {given} and A {model.A.shape} do not match {shapes} and {tuple(net.A.shape)}")
+    k = model.B.shape[1]
+    if k > net.B.shape[1] or model.transform.shape != tuple(net.transform.shape):
+        raise ValueError("cannot warm-start: the model has more inputs or another encoder input than this network")
+    with torch.no_grad():
+        for layer, (w, b) in zip(layers, model.layers):
+            layer.weight.copy_(torch.as_tensor(np.asarray(w), dtype=torch.float32))
+            layer.bias.copy_(torch.as_tensor(np.asarray(b), dtype=torch.float32))
+        net.transform.copy_(torch.as_tensor(model.transform, dtype=torch.float32))
+        net.input_mean.copy_(torch.as_tensor(model.input_mean, dtype=torch.float32))
+        net.input_std.copy_(torch.as_tensor(model.input_std, dtype=torch.float32))
+        net.A.copy_(torch.as_tensor(model.A, dtype=torch.float32))
+        b_internal = model.B * net.u_scale.detach().double().numpy()[None, :k]
+        net.B.zero_()
+        net.B[:, :k] = torch.as_tensor(b_internal, dtype=torch.float32)
+
+
 def to_inference(net: KoopmanNetwork, spec: FeatureSpec, info: dict | None = None) -> KoopmanModel:
     """The numpy model of a torch network (weights copied exactly, float32)."""
     a, b = external_matrices(net)
@@ -150,8 +178,13 @@ def train_network(
     progress: ProgressCallback | None = None,
     cancel: threading.Event | None = None,
     threads: int | None = None,
+    init: KoopmanModel | None = None,
 ) -> TrainingOutcome:
-    """Train on ``train`` windows, early-stop on ``val`` windows; returns the best epoch's model."""
+    """Train on ``train`` windows, early-stop on ``val`` windows; returns the best epoch's model.
+
+    ``init``: start from this model (:func:`warm_start`); it is then also the epoch-0
+    candidate, so the result is never worse on validation than where it started.
+    """
     if train.count == 0:
         raise ValueError("no training windows: the training sessions have no usable stretch of N_b steps")
     if val.count == 0:
@@ -165,20 +198,27 @@ def train_network(
         pass
     started = time.perf_counter()
     net = build_network(config, spec, train)
+    if init is not None:
+        warm_start(net, init)
     s_train = torch.as_tensor(train.features, dtype=torch.float32)
     u_train = torch.as_tensor(train.inputs, dtype=torch.float32)
     s_val = torch.as_tensor(val.features, dtype=torch.float32)
     u_val = torch.as_tensor(val.inputs, dtype=torch.float32)
+    factor = config.fine_tune_factor if init is not None else config.noam_factor
     optimiser = torch.optim.Adam(net.parameters(), lr=1.0, betas=(0.9, 0.98), eps=1e-9)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimiser,
-        lambda i: noam_rate(i + 1, lifted_dim=config.lifted_dim, warmup=config.warmup_steps, factor=config.noam_factor),
+        lambda i: noam_rate(i + 1, lifted_dim=config.lifted_dim, warmup=config.warmup_steps, factor=factor),
     )
     generator = torch.Generator().manual_seed(config.seed)
     outcome = TrainingOutcome(model=to_inference(net, spec))
     best_state = copy.deepcopy(net.state_dict())
     best_score = math.inf
     best_by_step = np.full(spec.horizon, np.nan)
+    if init is not None:
+        net.eval()
+        best_by_step = _val_rmse_by_step(net, s_val, u_val)
+        best_score = float(np.mean(best_by_step))
     stale = 0
     n = train.count
     for epoch in range(1, config.max_epochs + 1):

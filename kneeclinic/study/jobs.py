@@ -146,7 +146,15 @@ def model_is_done(path: Path, job: TrainJob, out: Path) -> bool:
         return False
     trained_on = sorted(entry.get("sha256", "") for entry in info.get("provenance", []))
     in_place = sorted(_sha256(out / f) for f in job.sessions)
-    return trained_on == in_place
+    if trained_on != in_place:
+        return False
+    if job.init is not None:  # a nested model must have started from the no-EMG model now in place
+        try:
+            base = load_model(out / job.init)
+        except ModelFileError:
+            return False
+        return (info.get("init") or {}).get("identity") == base.info.get("identity")
+    return True
 
 
 def run_train_job(
@@ -175,6 +183,7 @@ def run_train_job(
         progress=on_epoch,
         cancel=cancel,
         threads=job.threads,
+        init=load_model(out / job.init) if job.init is not None else None,
     )
     save_model(trained.model, final)
     report("unit", {"what": str(job.file), "skipped": False})

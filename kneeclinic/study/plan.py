@@ -104,6 +104,8 @@ class TrainJob:
     file: PurePosixPath
     sessions: tuple[PurePosixPath, ...]
     """The collection files it trains on, in collection order."""
+    init: PurePosixPath | None = None
+    """A nested EMG model's starting point: the same participant's no-EMG model file."""
 
     @property
     def key(self) -> str:
@@ -162,7 +164,8 @@ class StudyPlan:
     def depends_on(self, job: Job) -> tuple[str, ...]:
         """The keys of the jobs that must have finished before ``job`` can start."""
         if isinstance(job, TrainJob):
-            return (f"collect:{job.model.participant}",)
+            base = (f"collect:{job.model.participant}",)
+            return base + ((self.model_job(ModelKey(job.model.participant, False)).key,) if job.init is not None else ())
         if isinstance(job, EvaluateJob):
             needed = {self.model_job(t.model).key for t in job.sessions if t.model is not None}
             return tuple(sorted(needed)) or (f"collect:{job.participant.id}",)
@@ -222,17 +225,27 @@ def make_plan(study: Study) -> StudyPlan:
         for evaluation in study.evaluations:
             if evaluation.model == "non-personalized":
                 wanted[ModelKey(source.id, evaluation.emg)] = source
+    nested = study.training.config(emg=True, seed=study.seed).nested
+    if nested:  # every EMG model starts from the same participant's no-EMG model
+        for key, person in list(wanted.items()):
+            if key.emg:
+                wanted.setdefault(ModelKey(key.participant, False), person)
+
+    def model_file(person: ParticipantSpec, emg: bool) -> PurePosixPath:
+        config = study.training.config(emg=emg, seed=study.seed)
+        return PurePosixPath("participants", person.id, "models", _model_file(config, emg))
+
     trainings = []
     for key, person in wanted.items():
-        config = study.training.config(emg=key.emg, seed=study.seed)
         trainings.append(
             TrainJob(
                 participant=person,
                 model=key,
-                config=config,
+                config=study.training.config(emg=key.emg, seed=study.seed),
                 threads=study.training.threads,
-                file=PurePosixPath("participants", person.id, "models", _model_file(config, key.emg)),
+                file=model_file(person, key.emg),
                 sessions=collection_files[person.id],
+                init=model_file(person, False) if nested and key.emg else None,
             )
         )
 
