@@ -23,7 +23,7 @@ from kneeclinic.api import CONTROL_PERIOD_S, Reference
 from kneeclinic.background import BackgroundSession
 from kneeclinic.live import LiveSnapshot
 from kneeclinic.safety import SafetyState
-from kneeclinic.tui.widgets import LiveText, SafetyBar
+from kneeclinic.tui.widgets import SafetyBar, StripView
 
 AHEAD_S = 6.0
 """Seconds of reference shown ahead of the marker."""
@@ -86,7 +86,7 @@ def render_game(
     return text
 
 
-class GameCanvas(LiveText):
+class GameCanvas(StripView):
     """The canvas: redrawn by the screen's timer only when the tick count changed."""
 
     DEFAULT_CSS = "GameCanvas { height: 1fr; }"
@@ -113,7 +113,7 @@ class PatientViewScreen(Screen[None]):
 
     def compose(self) -> ComposeResult:
         yield SafetyBar()
-        yield GameCanvas("", id="game")
+        yield GameCanvas(id="game")
         with Horizontal(id="bottom"):
             yield Digits("---", id="angle")
             yield Static("knee angle (deg)\nfollow the yellow line with the marker\nv: clinician view", id="hint")
@@ -127,19 +127,21 @@ class PatientViewScreen(Screen[None]):
         if prepared is None:
             return
         snap: LiveSnapshot = self.session.live.snapshot()
-        state = snap.state if snap.ticks else None
+        running = not self.session.done
+        state = snap.state if (snap.ticks and running) else None
         canvas = self.query_one("#game", GameCanvas)
         width, height = canvas.content_size.width, canvas.content_size.height
         paused = state is SafetyState.SAFE
         key = (snap.ticks, width, height, paused)
-        self.query_one(SafetyBar).show(state, "v: clinician view", snap.events[-1:] if paused else ())
+        note = "v: clinician view" if running else "the session has ended. v: clinician view"
+        self.query_one(SafetyBar).show(state, note, snap.events[-1:] if paused else ())
         if key == self._key or width <= 0 or height <= 0:
             return
         self._key = key
         angle = float(snap.angle_deg[-1]) if snap.ticks else math.nan
         now = (snap.ticks - 1) * CONTROL_PERIOD_S if snap.ticks else 0.0
         with self.app.batch_update():
-            canvas.set(render_game(prepared.reference, now, angle, width, height,
+            canvas.show_text(render_game(prepared.reference, now, angle, width, height,
                                    prepared.config.safety.safe_range_deg, paused=paused))
             shown = f"{angle:.0f}" if math.isfinite(angle) else "---"
             digits = self.query_one("#angle", Digits)

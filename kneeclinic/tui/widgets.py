@@ -104,21 +104,46 @@ class LiveText(Widget):
         return self._content
 
 
-class PlotView(Widget):
-    """A character chart that redraws only when what it shows changed.
+class StripView(Widget):
+    """Text drawn through Textual's line API: each row a ready :class:`~textual.strip.Strip`.
 
-    It draws through Textual's line API: each row is a ready :class:`~textual.strip.Strip`
-    of a few segments, so a redraw skips markup and wrapping, and costs the UI thread
-    (and so the control loop waiting for the GIL) as little as a full-width plot can.
+    A redraw skips markup parsing and wrapping, so a full-width plot or the patient view
+    costs the UI thread (and so the control loop waiting for the GIL) as little as it can.
     """
+
+    def __init__(self, *, id: str | None = None, classes: str | None = None) -> None:
+        super().__init__(id=id, classes=classes)
+        self._strips: list[Strip] = []
+        self._text = Text()
+
+    def show_text(self, text: Text) -> None:
+        """Draw ``text`` (one row per line) at the next repaint."""
+        self._text = text
+        console = self.app.console
+        self._strips = [Strip(list(line.render(console)), line.cell_len) for line in text.split("\n", allow_blank=True)]
+        self.refresh()
+
+    @property
+    def content(self) -> Text:
+        """What is shown, as text (for tests)."""
+        return self._text
+
+    def render_line(self, y: int) -> Strip:
+        style = self.rich_style  # the widget's own (inherited) colours under the drawing
+        width = self.content_size.width
+        if y < len(self._strips):
+            return self._strips[y].crop_extend(0, width, style).apply_style(style)
+        return Strip.blank(width, style)
+
+
+class PlotView(StripView):
+    """A character chart that redraws only when what it shows changed."""
 
     DEFAULT_CSS = "PlotView { height: 1fr; min-height: 4; }"
 
     def __init__(self, *, id: str | None = None, classes: str | None = None) -> None:
         super().__init__(id=id, classes=classes)
         self._key: tuple[object, ...] | None = None
-        self._strips: list[Strip] = []
-        self._text = Text()
 
     def plot(self, series: Sequence[Series], y_range: tuple[float, float], *, key: object = None, unit: str = "") -> None:
         """Draw ``series``; ``key`` identifies the data (a tick count), so an unchanged plot is not redrawn."""
@@ -130,22 +155,7 @@ class PlotView(Widget):
             return
         self._key = whole_key
         rows = height - 1 if unit else height
-        self._text = render_plot(series, width, rows, y_range, unit=unit)
-        console = self.app.console
-        self._strips = [
-            Strip(list(line.render(console)), line.cell_len) for line in self._text.split("\n", allow_blank=True)
-        ]
-        self.refresh()
-
-    @property
-    def content(self) -> Text:
-        """What the plot shows, as text (for tests)."""
-        return self._text
-
-    def render_line(self, y: int) -> Strip:
-        if y < len(self._strips):
-            return self._strips[y].extend_cell_length(self.content_size.width)
-        return Strip.blank(self.content_size.width)
+        self.show_text(render_plot(series, width, rows, y_range, unit=unit))
 
 
 def level_bar(value: float, width: int = 20, *, full: float = 1.0) -> str:
@@ -212,4 +222,4 @@ class SafetyBar(LiveText):
         self.set(text)
 
 
-__all__ = ["LiveText", "PlotView", "SafetyBar", "Series", "level_bar", "render_histogram", "render_plot", "state_text"]
+__all__ = ["LiveText", "PlotView", "StripView", "SafetyBar", "Series", "level_bar", "render_histogram", "render_plot", "state_text"]
