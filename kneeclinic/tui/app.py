@@ -33,7 +33,11 @@ from kneeclinic.device import DeviceSettings, list_serial_ports
 from kneeclinic.participants import Participant
 from kneeclinic.plugins import PluginRegistry, load_plugins
 from kneeclinic.session import SessionConfig
+from kneeclinic.history import relative_to_data
 from kneeclinic.store.ids import DataLayout
+from kneeclinic.tui import calibration, collection, device, participants, results, therapy, training
+from kneeclinic.tui.help import HelpScreen
+from kneeclinic.tui.participants import ParticipantsScreen
 
 
 class Stoppable(Protocol):
@@ -151,8 +155,6 @@ class KneeClinicApp(App[int]):
 
     def rel(self, path: Path | None) -> str:
         """A path as shown to the user: relative to the data folder where it lies inside it."""
-        from kneeclinic.history import relative_to_data
-
         return "-" if path is None else relative_to_data(path, self.layout)
 
     def open_participant(self, record: Participant) -> None:
@@ -162,8 +164,6 @@ class KneeClinicApp(App[int]):
     # ------------------------------------------------------------ navigation
 
     def on_mount(self) -> None:
-        from kneeclinic.tui.participants import ParticipantsScreen
-
         if self.gil_switch_interval_s is not None:
             sys.setswitchinterval(self.gil_switch_interval_s)
         self.push_screen(ParticipantsScreen())
@@ -175,8 +175,6 @@ class KneeClinicApp(App[int]):
 
     def make_screen(self, name: str) -> Screen[Any]:
         """A fresh instance of a workflow screen."""
-        from kneeclinic.tui import calibration, collection, device, participants, results, therapy, training
-
         factories: dict[str, Callable[[], Screen[Any]]] = {
             "participants": participants.ParticipantsScreen,
             "device": device.DeviceScreen,
@@ -202,8 +200,6 @@ class KneeClinicApp(App[int]):
 
     def go_home(self) -> None:
         """Back to the participants screen (the bottom of the stack)."""
-        from kneeclinic.tui.participants import ParticipantsScreen
-
         while len(self.screen_stack) > 2 or (
             len(self.screen_stack) == 2 and not isinstance(self.screen, ParticipantsScreen)
         ):
@@ -212,8 +208,6 @@ class KneeClinicApp(App[int]):
             self.screen.refresh_participants()
 
     def action_help(self) -> None:
-        from kneeclinic.tui.help import HelpScreen
-
         if not isinstance(self.screen, HelpScreen):
             self.push_screen(HelpScreen())
 

@@ -25,7 +25,6 @@ from kneeclinic.background import BackgroundSession
 from kneeclinic.history import list_all_models
 from kneeclinic.live import LiveBuffer, LiveSnapshot
 from kneeclinic.protocols import list_protocols
-from kneeclinic.safety import SafetyState
 from kneeclinic.session import SessionConfig
 from kneeclinic.tui.base import FormInput, app_of, read_number
 from kneeclinic.tui.widgets import LiveText, PlotView, SafetyBar, Series, level_bar
