@@ -123,6 +123,8 @@ class CollectionProgress:
     """``time.monotonic()`` when the current step began (rests count down from it)."""
     session: BackgroundSession | None = None
     files: list[Path] = field(default_factory=list)
+    rmse_deg: dict[int, float] = field(default_factory=dict)
+    """Each finished group's tracking RMSE, by step index (a quick check of the data's quality)."""
     status: str = "ready"
     """``ready``, ``running``, ``completed``, ``stopped`` or ``failed``."""
     message: str = ""
@@ -191,6 +193,7 @@ class CollectionRun:
         result = session.run()
         if session.prepared is not None and result is not None:
             progress.files.append(session.prepared.path)
+            progress.rmse_deg[step.index] = result.rmse_deg
         if session.error is not None:
             progress.status, progress.message = "failed", session.error
             return False

@@ -80,6 +80,10 @@ class TrainingJob:
         self._cancel.set()
 
     @property
+    def cancel_requested(self) -> bool:
+        return self._cancel.is_set()
+
+    @property
     def done(self) -> bool:
         return self._thread is None or self.finished.is_set()
 

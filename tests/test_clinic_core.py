@@ -197,6 +197,7 @@ def test_a_collection_run_writes_one_file_per_group_and_stops_on_request(registr
     run = CollectionRun(CollectionPlan(groups=1, duration_s=3.0, rest_s=0.05), base, registry)
     progress = run.run()
     assert progress.status == "completed" and len(progress.files) == 2 and run.fraction_done() == 1.0
+    assert sorted(progress.rmse_deg) == [0, 2] and all(0.5 < v < 10.0 for v in progress.rmse_deg.values())
     entries, problems = list_sessions(DataLayout(data_dir), "A01")
     assert problems == [] and sorted(collection_files(entries)) == sorted(progress.files)
     assert sorted(e.mode for e in entries) == ["active", "passive"]

@@ -154,9 +154,14 @@ class CollectionScreen(Screen[None]):
         self.query_one("#overall", ProgressBar).update(progress=round(run.fraction_done() * 1000))
         table = self.query_one("#plan-steps", DataTable)
         index = progress.step_index
-        if index != self._shown_step:
-            for i in range(len(run.steps)):
-                status = "done" if i < index else ("now" if i == index and progress.status == "running" else "planned")
+        if index != self._shown_step or run.finished.is_set():
+            for i, step in enumerate(run.steps):
+                if i in progress.rmse_deg:
+                    status = f"RMSE {progress.rmse_deg[i]:.1f}"
+                elif i < index:
+                    status = "done"
+                else:
+                    status = "now" if i == index and progress.status == "running" else "planned"
                 table.update_cell(str(i), "status", status)
             self._shown_step = index
         session = progress.session

@@ -145,6 +145,13 @@ class TrainingScreen(Screen[None]):
         if job is None:
             return
         self.query_one("#train-progress", ProgressBar).update(progress=round(job.fraction_done() * 1000))
+        history = job.history[job.current]
+        if history and not job.done and not job.cancel_requested:
+            epoch, max_epochs, _, val = history[-1]
+            self.query_one("#train-status", Static).update(
+                f"{self.label(job.configs[job.current])}: epoch {epoch}/{max_epochs}, validation RMSE {val:.2f} deg "
+                f"(model {job.current + 1} of {len(job.configs)}). c cancels"
+            )
         series = []
         styles = [("•", "bold cyan"), ("·", "yellow")]
         values_all: list[float] = []
