@@ -218,6 +218,8 @@ class LiveSessionScreen(Screen[None]):
             self._show_end(session)
         elif session.phase == "running" and self.message.startswith("preparing"):
             self.message = f"recording to {app_of(self).rel(session.prepared.path if session.prepared else None)}"
+        if not self.is_current:
+            return  # the patient view (or help) is on top: drawing here would only cost the loop GIL time
         snap = self.live.snapshot()
         with self.app.batch_update():
             running = session.phase == "running" and not session.done
