@@ -233,6 +233,12 @@ class CollectionRun:
             into = session.live.snapshot().ticks * 0.02 if session is not None else 0.0
         return self.plan.progress(index, into)
 
+    def estop(self) -> None:
+        """E-stop the running group (the collection waits in the safe state for a re-arm or a stop)."""
+        session = self.progress.session
+        if session is not None:
+            session.estop()
+
     def skip_rest(self) -> None:
         self._skip_rest.set()
 

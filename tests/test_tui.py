@@ -175,3 +175,19 @@ async def test_the_command_palette_follows_the_screen(data_dir: Path, registry) 
         titles = [c.title for c in app.get_system_commands(app.screen)]
         assert "E-STOP (space)" in titles and "Re-arm (r)" in titles
         await pilot.press("ctrl+q")
+
+
+async def test_the_estop_works_from_the_help_screen_over_a_running_session(data_dir: Path, registry) -> None:
+    from kneeclinic.tui.help import HelpScreen
+
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0, demo_duration_s=60.0)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("d")
+        screen = app.screen
+        await wait_for(lambda: screen.live.snapshot().ticks > 20)
+        await pilot.press("f1")
+        assert isinstance(app.screen, HelpScreen)
+        await pilot.press("space")
+        await wait_for(lambda: screen.live.snapshot().state is SafetyState.SAFE)
+        assert [e.kind for e in screen.live.snapshot().events] == ["estop"]
+        await pilot.press("ctrl+q")

@@ -54,7 +54,7 @@ async def test_whole_workflow_on_the_simulated_leg(data_dir: Path, registry: Plu
         await pilot.press(*"A01")
         notes = app.screen.query_one("#notes")
         notes.focus()
-        await pilot.press(*"knee-OA")
+        await pilot.press(*"knee OA")  # a space types into a field while nothing moves
         await pilot.press("enter")
         await pilot.pause()
         assert app.participant is not None and app.participant.id == "A01"
@@ -130,7 +130,7 @@ async def test_whole_workflow_on_the_simulated_leg(data_dir: Path, registry: Plu
     # ------------------------------------------------------------------ the files
     person = data_dir / "participants" / "A01"
     record = json.loads((person / "participant.json").read_text())
-    assert record["id"] == "A01" and record["notes"] == "knee-OA" and tuple(record["safe_range_deg"]) == safe_range
+    assert record["id"] == "A01" and record["notes"] == "knee OA" and tuple(record["safe_range_deg"]) == safe_range
     stored = load_calibration(person / "calibration.json")
     (check,) = (person / "checks").glob("*.h5")
     sessions = sorted((person / "sessions").glob("*.h5"))

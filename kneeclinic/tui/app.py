@@ -89,6 +89,9 @@ class KneeClinicApp(App[int]):
     BINDINGS = [
         Binding("ctrl+q", "quit", "Quit", id="quit", priority=True),
         Binding("f1", "help", "Help", id="help"),
+        # The E-stop on a screen shown over a moving one (help, the palette); the moving
+        # screens bind space themselves. Active only while something moves (check_action).
+        Binding("space", "estop_all", "E-STOP", id="estop-all", priority=True, show=False),
         *[Binding(key, f"goto('{name}')", text.split(":")[0], id=f"goto-{name}", show=False) for key, name, text in WORKFLOW],
     ]
 
@@ -152,6 +155,19 @@ class KneeClinicApp(App[int]):
         """True while something tracked still runs (a session, a collection, training...)."""
         self._jobs = [j for j in self._jobs if not j.done]
         return bool(self._jobs)
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "estop_all":
+            return self.busy() and not hasattr(self.screen, "action_estop")
+        return True
+
+    def action_estop_all(self) -> None:
+        """E-stop everything that runs (from a screen that has no E-stop of its own)."""
+        for job in self._jobs:
+            estop = getattr(job, "estop", None)
+            if estop is not None and not job.done:
+                estop()
+        self.notify("E-stop: actuator vented. Go back to the session screen to re-arm (r).", severity="error")
 
     def rel(self, path: Path | None) -> str:
         """A path as shown to the user: relative to the data folder where it lies inside it."""

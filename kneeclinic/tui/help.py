@@ -25,7 +25,8 @@ HELP_TEXT = """\
   7 results: RMSE, error histogram, earlier sessions
 
 [b]Safety[/b]
-  space is the E-stop on every screen that moves the knee; the bar on top always says so and
+  space is the E-stop on every screen that moves the knee (and here, while a session runs);
+  the bar on top always says so and
   shows the supervisor's state and its latest event. The safe state vents the actuator (duty 0).
   Nothing resumes by itself: r re-arms (refused while the fault persists, the screen says why).
   Leaving a screen or quitting (ctrl+q) stops the session and closes its file first.
