@@ -47,9 +47,13 @@ def evaluate_participant(participant: str, presets: list[str], root: Path, threa
     out: dict[str, Any] = {"participant": participant, "presets": {}}
     for name in presets:
         entry: dict[str, Any] = {}
-        for emg in (True, False):
+        no_emg_model = None
+        for emg in (False, True):  # no-EMG first: a nested preset starts the EMG model from it
             config = preset(name).replace(emg=emg)
-            trained = train_from_sessions(train_paths, config, participant=participant, threads=threads)
+            init = no_emg_model if emg and config.nested else None
+            trained = train_from_sessions(train_paths, config, participant=participant, threads=threads, init=init)
+            if not emg:
+                no_emg_model = trained.model
             spec = trained.model.spec
             test = load_sessions(test_paths, participant=participant)
             modes = {"all": None, "passive": "passive", "active": "active"}
