@@ -19,7 +19,9 @@ HEADLESS = [
     "kneeclinic.store.session_file",
     "kneeclinic.store.reader",
     "kneeclinic.plugins",
-    # the clinic workflow's core, which the TUI calls
+]
+
+CLINIC_CORE = [
     "kneeclinic.participants",
     "kneeclinic.device",
     "kneeclinic.calibration_wizard",
@@ -28,6 +30,7 @@ HEADLESS = [
     "kneeclinic.background",
     "kneeclinic.training_job",
 ]
+"""The clinic workflow's core, which the TUI calls: headless too (one interpreter for all)."""
 
 
 @pytest.mark.parametrize("module", HEADLESS)
@@ -35,6 +38,16 @@ def test_headless_entry_point_does_not_import_textual(module: str) -> None:
     code = (
         f"import sys, importlib; importlib.import_module({module!r}); "
         "from kneeclinic.plugins import load_plugins; load_plugins(); "
+        "bad = [m for m in sys.modules if m == 'textual' or m.startswith('textual.')]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_the_clinic_core_does_not_import_textual() -> None:
+    code = (
+        f"import sys, importlib; [importlib.import_module(m) for m in {CLINIC_CORE!r}]; "
         "bad = [m for m in sys.modules if m == 'textual' or m.startswith('textual.')]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
