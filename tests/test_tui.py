@@ -166,10 +166,15 @@ async def test_device_screen_connects_a_vented_live_view(data_dir: Path, registr
 
 
 async def test_the_command_palette_follows_the_screen(data_dir: Path, registry) -> None:
+    from tests.clinic_data import participant
+
+    participant(data_dir, "Q7")
     app = KneeClinicApp(data_dir=data_dir, registry=registry, demo_speed=5.0)
     async with app.run_test(size=(80, 24)) as pilot:
-        titles = [c.title for c in app.get_system_commands(app.screen)]
-        assert "1 Participants: list, create, open" in titles and "New participant (n)" in titles
+        commands = {c.title: c for c in app.get_system_commands(app.screen)}
+        assert "1 Participants: list, create, open" in commands and "New participant (n)" in commands
+        commands["Open participant Q7"].callback()
+        assert app.participant is not None and app.participant.id == "Q7"
         await pilot.press("d")
         await wait_for(lambda: app.screen.session is not None)
         titles = [c.title for c in app.get_system_commands(app.screen)]

@@ -30,7 +30,7 @@ from textual.screen import Screen
 
 from kneeclinic.collection_plan import CollectionPlan
 from kneeclinic.device import DeviceSettings, list_serial_ports
-from kneeclinic.participants import Participant
+from kneeclinic.participants import Participant, list_participants
 from kneeclinic.plugins import PluginRegistry, load_plugins
 from kneeclinic.session import SessionConfig
 from kneeclinic.history import relative_to_data
@@ -232,6 +232,10 @@ class KneeClinicApp(App[int]):
         for key, name, text in WORKFLOW:
             yield SystemCommand(f"{key} {text}", f"go to the {name} screen", lambda n=name: self.action_goto(n))
         yield SystemCommand("Help (F1)", "keys, workflow and safety", self.action_help)
+        if not self.busy():
+            for record in list_participants(self.layout)[0]:
+                yield SystemCommand(f"Open participant {record.id}", f"{record.leg_side} leg, {record.notes or 'no notes'}",
+                                    lambda r=record: self._open_from_palette(r))
         for binding in getattr(screen, "BINDINGS", []):
             if isinstance(binding, Binding) and binding.description:
                 action = binding.action
@@ -241,6 +245,10 @@ class KneeClinicApp(App[int]):
                     lambda a=action, s=screen: self.call_later(s.run_action, a),
                 )
         yield from super().get_system_commands(screen)
+
+    def _open_from_palette(self, record: Participant) -> None:
+        self.open_participant(record)
+        self.go_home()
 
     async def action_quit(self) -> None:
         """Stop whatever runs (each session's file is closed with status ``stopped``), then exit."""
