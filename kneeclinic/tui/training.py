@@ -86,7 +86,7 @@ class TrainingScreen(Screen[None]):
                     yield Label("preset")
                     yield Select([(name, name) for name in PRESETS], value=DEFAULT_PRESET, allow_blank=False, compact=True, id="preset")
                     yield Checkbox("EMG as model input", value=True, compact=True, id="emg")
-                    yield Checkbox("also train the other (compare)", value=True, compact=True, id="compare")
+                    yield Checkbox("compare EMG vs no EMG", value=True, compact=True, id="compare")
             yield Static("", id="train-status", classes="message")
             yield ProgressBar(total=1000, show_eta=False, id="train-progress")
             yield PlotView(id="loss")
