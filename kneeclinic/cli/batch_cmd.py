@@ -144,13 +144,17 @@ def run(args: argparse.Namespace) -> int:
 
     console = Console(stderr=True)
     total = make_plan(study).units
-    if console.is_terminal and not args.json:
-        with BarProgress(total, console) as progress:
+    try:
+        if console.is_terminal and not args.json:
+            with BarProgress(total, console) as progress:
+                result = run_study(study, out, jobs=args.jobs, registry=registry, plugins_dirs=args.plugins_dir,
+                                   progress=progress, report=not args.no_report)
+        else:
             result = run_study(study, out, jobs=args.jobs, registry=registry, plugins_dirs=args.plugins_dir,
-                               progress=progress, report=not args.no_report)
-    else:
-        result = run_study(study, out, jobs=args.jobs, registry=registry, plugins_dirs=args.plugins_dir,
-                           progress=LineProgress(total, console), report=not args.no_report)
+                               progress=LineProgress(total, console), report=not args.no_report)
+    except KeyboardInterrupt:
+        print(f"kneeclinic: interrupted; finished work is kept in {out}: rerun the same command to resume", file=sys.stderr)
+        return EXIT_FAILED
     outcome = result.outcome
     record = {
         "out": str(result.out),

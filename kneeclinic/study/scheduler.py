@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import queue as queue_module
+import signal
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -81,15 +82,20 @@ def _priority(plan: StudyPlan, job: Job) -> tuple[int, int]:
 
 
 _WORKER_REGISTRY: PluginRegistry | None = None
+_WORKER_EVENTS: Any = None
 
 
-def _init_worker(plugins_dirs: Sequence[str]) -> None:
-    global _WORKER_REGISTRY
+def _init_worker(plugins_dirs: Sequence[str], events: Any) -> None:
+    """In each worker: load the plugins once, keep the progress queue, leave Ctrl-C to the parent."""
+    global _WORKER_REGISTRY, _WORKER_EVENTS
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the workers, once
     _WORKER_REGISTRY = load_plugins([Path(p) for p in plugins_dirs])
+    _WORKER_EVENTS = events
 
 
-def _run_in_worker(job: Job, out: str, plan: StudyPlan, events: Any) -> None:
+def _run_in_worker(job: Job, out: str, plan: StudyPlan) -> None:
     assert _WORKER_REGISTRY is not None
+    events = _WORKER_EVENTS
     run_job(job, Path(out), plan, _WORKER_REGISTRY, report=lambda kind, details: events.put((job.key, kind, details)))
 
 
@@ -152,50 +158,57 @@ def run_plan(
         return outcome
 
     context = multiprocessing.get_context("spawn")
-    with context.Manager() as manager:
-        events = manager.Queue()
-        running: dict[Future[None], Job] = {}
-        with ProcessPoolExecutor(
-            max_workers=jobs, mp_context=context, initializer=_init_worker, initargs=([str(p) for p in plugins_dirs],)
-        ) as pool:
-            try:
-                while waiting or running:
-                    settle_blocked()
-                    stopping = stop_requested is not None and stop_requested()
-                    while not stopping and len(running) < jobs:
-                        job = next((j for j in waiting if ready(j)), None)
-                        if job is None:
-                            break
-                        waiting.remove(job)
-                        progress.started(job)
-                        running[pool.submit(_run_in_worker, job, str(out), plan, events)] = job
-                    if stopping and not running:
-                        for job in waiting:
-                            outcome.skipped[job.key] = "the study was stopped"
-                            progress.skipped(job, "the study was stopped")
-                        waiting.clear()
+    events = context.Queue()
+    running: dict[Future[None], Job] = {}
+    pool = ProcessPoolExecutor(
+        max_workers=jobs, mp_context=context, initializer=_init_worker,
+        initargs=([str(p) for p in plugins_dirs], events),
+    )
+    try:
+        try:
+            while waiting or running:
+                settle_blocked()
+                stopping = stop_requested is not None and stop_requested()
+                while not stopping and len(running) < jobs:
+                    job = next((j for j in waiting if ready(j)), None)
+                    if job is None:
                         break
-                    if not running:
-                        break
-                    finished, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)
-                    _drain(events, by_key, progress)
-                    for future in finished:
-                        job = running.pop(future)
-                        error = future.exception()
-                        if error is None:
-                            outcome.done.append(job.key)
-                            progress.finished(job, None)
-                        else:
-                            outcome.failed[job.key] = describe_exception(error)
-                            progress.finished(job, outcome.failed[job.key])
-            except BaseException:
-                for future in running:
-                    future.cancel()
-                pool.shutdown(wait=False, cancel_futures=True)
-                for process in list(getattr(pool, "_processes", {}).values()):
-                    process.terminate()
-                raise
-            _drain(events, by_key, progress)
+                    waiting.remove(job)
+                    progress.started(job)
+                    running[pool.submit(_run_in_worker, job, str(out), plan)] = job
+                if stopping and not running:
+                    for job in waiting:
+                        outcome.skipped[job.key] = "the study was stopped"
+                        progress.skipped(job, "the study was stopped")
+                    waiting.clear()
+                    break
+                if not running:
+                    break
+                finished, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)
+                _drain(events, by_key, progress)
+                for future in finished:
+                    job = running.pop(future)
+                    error = future.exception()
+                    if error is None:
+                        outcome.done.append(job.key)
+                        progress.finished(job, None)
+                    else:
+                        outcome.failed[job.key] = describe_exception(error)
+                        progress.finished(job, outcome.failed[job.key])
+        except BaseException:
+            # Ctrl-C or a crash here: stop the workers now; what they were writing is
+            # left under temporary names, which a rerun removes and redoes
+            processes = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.join(timeout=5)
+            raise
+        _drain(events, by_key, progress)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        events.close()
     outcome.wall_s = time.perf_counter() - started_at
     return outcome
 
