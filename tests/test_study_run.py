@@ -194,3 +194,25 @@ def test_a_failing_job_is_reported_and_the_rest_of_the_study_still_runs(tmp_path
     assert summary["failures"][0]["job"] == "evaluate:P2:broken"
     report = (out / "report.md").read_text()
     assert "**This study is incomplete**" in report and "kmpc: unknown preset 'fastest'" in report
+
+
+def test_ctrl_c_stops_a_parallel_batch_cleanly_and_the_rerun_completes(smoke_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "kneeclinic.cli.main", "batch", str(SMOKE), "--out", str(out), "--jobs", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None and not list(out.glob("participants/*/models/*.h5")):
+        time.sleep(0.02)
+    assert process.poll() is None, "the batch finished before it could be interrupted"
+    os.killpg(process.pid, signal.SIGINT)  # what a terminal sends to the whole process group
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 1
+    assert b"interrupted; finished work is kept in" in err and b"Traceback" not in err
+    rerun = subprocess.run(
+        [sys.executable, "-m", "kneeclinic.cli.main", "batch", str(SMOKE), "--out", str(out), "--jobs", "2", "--json"],
+        capture_output=True, timeout=240,
+    )
+    assert rerun.returncode == 0, rerun.stderr.decode()
+    assert without_timings(_summary(out)) == without_timings(_summary(smoke_run))
