@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from kneeclinic.api import CONTROL_PERIOD_S, DEVICE_RANGE_DEG, CalibrationTask, Plant, PlantContext, Reference
+from kneeclinic.background import GC_PAUSE
 from kneeclinic.calibration import HANGING_ANGLE_DEG, Calibration, CalibrationError
 from kneeclinic.clock import FastClock, LoopClock
 from kneeclinic.device import HoldReference
@@ -64,7 +65,30 @@ def _run_vented(
     live: LiveBuffer | None = None,
     offset_deg: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Start the plant, settle, then record ``seconds`` of (IMU angles, raw EMG) under the safe command."""
+    """Start the plant, settle, then record ``seconds`` of (IMU angles, raw EMG) under the safe command.
+
+    Garbage collection pauses while it records: a device link times out after tens of
+    milliseconds of silence (see :class:`kneeclinic.background.GcPause`).
+    """
+    GC_PAUSE.acquire()
+    try:
+        return _record_vented(plant, task, seconds, mode=mode, reference=reference, clock=clock, live=live,
+                              offset_deg=offset_deg)
+    finally:
+        GC_PAUSE.release()
+
+
+def _record_vented(
+    plant: Plant,
+    task: CalibrationTask,
+    seconds: float,
+    *,
+    mode: str,
+    reference: Reference | None,
+    clock: LoopClock | None,
+    live: LiveBuffer | None,
+    offset_deg: float,
+) -> tuple[np.ndarray, np.ndarray]:
     plant.start(PlantContext(mode=mode, reference=reference or HoldReference(), seed=0))  # type: ignore[arg-type]
     clock = clock or FastClock()
     settle = round(SETTLE_S / CONTROL_PERIOD_S)

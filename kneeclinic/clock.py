@@ -3,13 +3,6 @@
 The loop asks its clock to wait for the start of tick k; a paced clock sleeps until
 then and reports how late it woke (the deadline slip), a fast clock returns at once.
 Injected, so tests drive the loop without sleeping.
-
-Each clock also says how the controller's compute time is measured against the safety
-budget. Paced, it is wall-clock time: a controller that is preempted still misses its
-real deadline. Fast, there is no real deadline, and wall-clock time would make a
-session's outcome depend on what else the computer is doing (a batch on two cores with
-two workers once tripped a 0.5 ms controller at 25 ms); there it is the thread's CPU
-time, so a seeded fast session gives the same result on a busy or an idle machine.
 """
 
 from __future__ import annotations
@@ -27,9 +20,6 @@ class LoopClock(Protocol):
     def wait_for_tick(self, tick: int, period_s: float) -> float:
         """Block until tick ``tick`` is due; return the lateness in milliseconds (0 if on time)."""
 
-    def compute_time(self) -> float:
-        """Seconds, for timing the controller: differences matter, not the origin."""
-
 
 class FastClock:
     """Runs the loop as fast as the computer can (simulation, batch, tests)."""
@@ -39,9 +29,6 @@ class FastClock:
 
     def wait_for_tick(self, tick: int, period_s: float) -> float:
         return 0.0
-
-    def compute_time(self) -> float:
-        return time.thread_time()
 
 
 class WallClock:
@@ -70,6 +57,3 @@ class WallClock:
         while time.perf_counter() < due:
             pass
         return max(0.0, (time.perf_counter() - due) * 1000.0)
-
-    def compute_time(self) -> float:
-        return time.perf_counter()

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from kneeclinic.api import CONTROL_PERIOD_S, Plant, PlantContext, Reference
+from kneeclinic.background import GC_PAUSE
 from kneeclinic.calibration import HANGING_ANGLE_DEG, Calibration
 from kneeclinic.clock import FastClock, LoopClock, WallClock
 from kneeclinic.emg import EmgPipeline
@@ -193,12 +194,16 @@ class SensorMonitor:
         return self._thread is not None and self._thread.is_alive()
 
     def run(self) -> None:
+        # A device link times out after tens of milliseconds of silence: no garbage
+        # collection pauses while it is open (see background.GcPause).
+        GC_PAUSE.acquire()
         try:
             with connected(self.registry, self.settings, self.participant_id) as plant:
                 self._loop(plant)
         except Exception as exc:  # a plugin failure is shown, never raised into the UI
             self.error = describe_exception(exc)
         finally:
+            GC_PAUSE.release()
             self.live.finish("error" if self.error else "stopped")
 
     def _loop(self, plant: Plant) -> None:

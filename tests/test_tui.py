@@ -196,3 +196,42 @@ async def test_the_estop_works_from_the_help_screen_over_a_running_session(data_
         await wait_for(lambda: screen.live.snapshot().state is SafetyState.SAFE)
         assert [e.kind for e in screen.live.snapshot().events] == ["estop"]
         await pilot.press("ctrl+q")
+
+
+async def test_the_device_screen_drives_the_serial_plant_through_an_emulated_device(data_dir: Path, registry) -> None:
+    """Serial port chosen on the device screen: the vented live view, then a session over the link."""
+    from kneeclinic.tui.device import MANUAL_PORT, DeviceScreen
+    from kneeclinic.tui.therapy import TherapySetupScreen
+    from tests.clinic_data import calibrate, participant
+    from tests.serial_emulators import emulator_thread
+
+    participant(data_dir, "D1")
+    calibrate(registry, data_dir, "D1")
+    app = KneeClinicApp(data_dir=data_dir, registry=registry, port_lister=lambda: [])
+    with emulator_thread(registry) as device:
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.press("enter")  # open D1
+            await pilot.press("2")
+            screen = app.screen
+            assert isinstance(screen, DeviceScreen)
+            screen.query_one("#plant").value = "serial"
+            screen.query_one("#port").value = MANUAL_PORT
+            screen.query_one("#port-path").value = device.path
+            await pilot.press("c")
+            await wait_for(lambda: screen.monitor is not None and screen.monitor.live.snapshot().ticks > 10)
+            assert screen.monitor.error is None and "serial" in app.device.describe()
+            await pilot.press("c")  # disconnect: the port is free for the session
+            await wait_for(lambda: not screen.monitor.running)
+            await pilot.press("escape")
+            await pilot.press("6")
+            setup = app.screen
+            assert isinstance(setup, TherapySetupScreen)
+            setup.query_one("#duration").focus()
+            await pilot.press("end", "backspace", "backspace", "3", "enter")
+            live = app.screen
+            await wait_for(lambda: live.session is not None and live.session.closed.is_set())
+            assert live.session.error is None and live.session.result.status == "completed"
+    assert not device.error
+    (path,) = (data_dir / "participants" / "D1" / "sessions").glob("*.h5")
+    with SessionFile.open(path) as session:
+        assert session.metadata["plant"]["name"] == "serial" and session.n_ticks == 150
