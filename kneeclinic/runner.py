@@ -115,6 +115,10 @@ class SessionRunner:
         self.calibration = calibration
         self.recorder = recorder
         self.clock = clock or FastClock()
+        # The controller's budget: wall-clock time against a real device, where a late tick
+        # is late for the knee; CPU time against a simulation, where preemption by other
+        # work must not change a seeded session's outcome (see docs/safety.md).
+        self._compute_time = time.perf_counter if plant.paced_by_device else time.thread_time
         self.live = live
         self.preview_steps = preview_steps
         self.stop_after_fault_s = stop_after_fault_s
@@ -218,7 +222,7 @@ class SessionRunner:
                     previous_duty=previous_duty,
                     dt_s=dt,
                 )
-                c0 = self.clock.compute_time()
+                c0 = self._compute_time()
                 try:
                     duty = float(self.controller.compute(observation))
                     duty_command = duty
@@ -227,7 +231,7 @@ class SessionRunner:
                 except Exception as exc:
                     duty = None
                     controller_error = describe_exception(exc)
-                c_ms = (self.clock.compute_time() - c0) * 1000.0
+                c_ms = (self._compute_time() - c0) * 1000.0
                 controller_ms[k] = c_ms
             command = sup.command(
                 t,

@@ -204,7 +204,7 @@ def test_a_controller_over_its_cpu_budget_trips_in_a_fast_session() -> None:
     assert result.controller_ms[10] >= 25.0
 
 
-def test_a_fast_session_times_the_controller_on_cpu_time_so_load_cannot_change_it() -> None:
+def test_a_simulated_session_times_the_controller_on_cpu_time_so_load_cannot_change_it() -> None:
     # blocked (as if preempted by another process) for longer than the budget, but using no CPU
     runner, _, _, rec = make(controller=Slow(at=10, ms=30.0, spin=False), duration=1.0)
     result = runner.run()
@@ -212,9 +212,17 @@ def test_a_fast_session_times_the_controller_on_cpu_time_so_load_cannot_change_i
     assert result.controller_ms[10] < 15.0
 
 
-def test_a_paced_session_times_the_controller_on_the_wall_clock() -> None:
+def test_a_session_on_a_real_device_times_the_controller_on_the_wall_clock() -> None:
+    device = LagKnee()
+    device.paced_by_device = True  # hardware: a late tick is late for the knee, whatever the CPU did
+    runner, _, _, rec = make(plant=device, controller=Slow(at=5, ms=30.0, spin=False), duration=0.4)
+    runner.run()
+    assert [e[1] for e in rec.events] == ["deadline-missed"]
+
+
+def test_a_paced_simulation_times_the_controller_on_cpu_time() -> None:
     from kneeclinic.clock import WallClock
 
     runner, _, _, rec = make(controller=Slow(at=5, ms=30.0, spin=False), duration=0.4, clock=WallClock(speed=4.0))
     runner.run()
-    assert [e[1] for e in rec.events] == ["deadline-missed"]
+    assert rec.events == []
