@@ -240,7 +240,7 @@ def write_report(summary: Mapping[str, Any], plan: StudyPlan, out: Path) -> Path
         samples = {name: np.concatenate(chunks) for name, chunks in compute.items()}
         budget = SafetyLimits().controller_budget_ms
         figures.compute_times(samples, budget, fig_dir / "compute.png")
-        lines += ["## Per-tick controller compute time (this computer)", ""]
+        lines += ["## Per-tick controller compute time (this computer; CPU time of the loop thread, as the supervisor checks it)", ""]
         lines += _table(
             ["controller", "p50 ms", "p99 ms", "max ms", "ticks"],
             [[n, _f(float(np.percentile(v, 50)), 3), _f(float(np.percentile(v, 99)), 3), _f(float(v.max()), 3), str(v.size)] for n, v in samples.items()],
