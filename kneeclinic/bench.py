@@ -143,7 +143,8 @@ def format_report(report: dict[str, Any]) -> str:
             f"({training['seconds_per_epoch']:.2f} s/epoch), step-16 validation RMSE {training['val_rmse_deg_last']:.2f} deg"
         )
     lines.append(f"control tick compute time, ms (participant {report['participant']}, "
-                 f"{report['repeats']} x {report['duration_s']:.0f} s sessions; budget 20 ms):")
+                 f"{report['repeats']} x {report['duration_s']:.0f} s sessions; budget 20 ms;")
+    lines.append("  ctrl: the controller, CPU time of the loop thread; tick: the whole host-side tick, wall clock):")
     lines.append(f"  {'controller':<16} {'ctrl p50':>9} {'ctrl p99':>9} {'ctrl max':>9} {'tick p50':>9} {'tick p99':>9} {'tick max':>9}")
     for name, row in report["controllers"].items():
         if "skipped" in row:
