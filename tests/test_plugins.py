@@ -196,3 +196,48 @@ def test_options_required_and_defaults() -> None:
     assert opts.float("kp", 0.1) == 0.1 and opts.used_keys() == {"kp"} and opts.used_keys(real=True) == set()
     with pytest.raises(OptionError, match="option 'port' is required"):
         opts.str("port")
+
+
+def test_a_study_compares_the_guide_example_with_pid_in_parallel_workers(tmp_path: Path, capsys) -> None:
+    """A plugin author's controller from --plugins-dir reaches batch's spawned workers; no models needed."""
+    from kneeclinic.cli.main import main
+
+    write(tmp_path / "p", "feedforward_p.py", guide_example())
+    study = tmp_path / "compare.toml"
+    study.write_text("""
+[study]
+name = "compare"
+
+[[participants]]
+id = "R3"
+plant = { name = "simulated-leg", participant = "random:3" }
+
+[collection]
+groups = 1
+modes = ["passive"]
+duration_s = 2
+
+[training]
+emg = []
+
+[[evaluations]]
+controller = "feedforward-p"
+modes = ["passive"]
+duration_s = 4
+repeats = 2
+options = { kp = 0.1 }
+
+[[evaluations]]
+controller = "pid"
+modes = ["passive"]
+duration_s = 4
+repeats = 2
+""")
+    out = tmp_path / "out"
+    assert main(["batch", str(study), "--out", str(out), "--jobs", "2", "--plugins-dir", str(tmp_path / "p"), "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["complete"] is True and record["models"] == 0 and record["runs"] == 4
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted({r["controller"] for r in summary["runs"]}) == ["feedforward-p", "pid"]
+    assert all(r["model"] == "none" and r["participant"] == "R3" for r in summary["runs"])
+    assert "## Table II" not in (out / "report.md").read_text()  # no model-based controller: no KMPC table

@@ -221,7 +221,8 @@ def make_plan(study: Study) -> StudyPlan:
     if source is not None:
         # the source's model is always trained (with EMG when the study trains EMG models),
         # plus any other variant a non-personalized evaluation asks for
-        wanted[ModelKey(source.id, True in study.training.emg)] = source
+        if study.training.emg:
+            wanted[ModelKey(source.id, True in study.training.emg)] = source
         for evaluation in study.evaluations:
             if evaluation.model == "non-personalized":
                 wanted[ModelKey(source.id, evaluation.emg)] = source

@@ -256,8 +256,8 @@ def _training(path: Path, table: Mapping[str, Any], study_seed: int) -> Training
         raise reader.fail("preset", f"unknown preset {name!r} (known: {', '.join(sorted(PRESETS))})")
     emg_value = reader._value("emg", [True, False], False)
     emg_list = [emg_value] if isinstance(emg_value, bool) else emg_value
-    if not isinstance(emg_list, list) or not emg_list or not all(isinstance(v, bool) for v in emg_list):
-        raise reader.fail("emg", "must be true, false, or a list of them (e.g. [true, false])")
+    if not isinstance(emg_list, list) or not all(isinstance(v, bool) for v in emg_list):
+        raise reader.fail("emg", "must be true, false, or a list of them (e.g. [true, false]; [] trains no models)")
     if len(set(emg_list)) != len(emg_list):
         raise reader.fail("emg", "lists an entry twice")
     overrides = dict(reader.table_of("overrides"))
