@@ -107,7 +107,7 @@ def test_rerun_skips_what_is_done_and_redoes_a_damaged_file(smoke_run: Path, tmp
 
     result = run_study(load_study(SMOKE), out, jobs=1)
     assert result.outcome.ok
-    assert without_timings(result.summary) == without_timings(before)
+    assert _differences(result.summary, before) == []
     assert (victim.parent / (victim.name + ".invalid")).exists()
     with h5py.File(victim, "r") as h5:
         assert "summary" in h5
@@ -118,9 +118,27 @@ def _batch(out: Path, *extra: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "kneeclinic.cli.main", "batch", str(SMOKE), "--out", str(out), "--jobs", "1", *extra],
         stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
+        stderr=subprocess.PIPE,
         start_new_session=True,
     )
+
+
+def _differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Readable differences between two summaries, timings aside (for a failing assertion)."""
+    a, b = without_timings(a), without_timings(b)
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if a.get(key) == b.get(key):
+            continue
+        if isinstance(a.get(key), list) and isinstance(b.get(key), list):
+            for x, y in zip(a[key], b[key]):
+                if x != y:
+                    out.append(f"{key}: {x.get('file')}: " + ", ".join(f"{k} {x.get(k)!r} != {y.get(k)!r}" for k in x if x.get(k) != y.get(k)))
+            if len(a[key]) != len(b[key]):
+                out.append(f"{key}: {len(a[key])} entries != {len(b[key])}")
+        else:
+            out.append(f"{key}: {a.get(key)!r} != {b.get(key)!r}")
+    return out
 
 
 def test_killing_a_batch_midway_and_rerunning_completes_with_identical_results(smoke_run: Path, tmp_path: Path) -> None:
@@ -138,12 +156,12 @@ def test_killing_a_batch_midway_and_rerunning_completes_with_identical_results(s
     assert not (out / "summary.json").exists()
 
     rerun = _batch(out, "--json")
-    output, _ = rerun.communicate(timeout=240)
-    assert rerun.returncode == 0, output.decode()
-    record = json.loads(output.decode()[output.decode().index("{"):])
+    output, errors = rerun.communicate(timeout=240)
+    assert rerun.returncode == 0, errors.decode()
+    record = json.loads(output.decode())
     assert record["complete"] is True
     assert not list(out.rglob("*.partial.h5"))
-    assert without_timings(_summary(out)) == without_timings(_summary(smoke_run))
+    assert _differences(_summary(out), _summary(smoke_run)) == []
 
 
 FAILING_STUDY = """
@@ -215,4 +233,4 @@ def test_ctrl_c_stops_a_parallel_batch_cleanly_and_the_rerun_completes(smoke_run
         capture_output=True, timeout=240,
     )
     assert rerun.returncode == 0, rerun.stderr.decode()
-    assert without_timings(_summary(out)) == without_timings(_summary(smoke_run))
+    assert _differences(_summary(out), _summary(smoke_run)) == []

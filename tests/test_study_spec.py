@@ -190,3 +190,17 @@ def test_shipped_studies_check(name: str, capsys: pytest.CaptureFixture[str]) ->
     study = load_study(REPO / "studies" / name)
     assert [p.id for p in study.participants] == (["P1", "P2", "P3", "P4", "P5"] if name == "paper.toml" else ["P1", "P4"])
     assert study.non_personalized is not None and study.non_personalized.id == "D0"
+
+
+def test_a_first_run_stopped_while_claiming_its_folder_can_be_rerun(tmp_path: Path) -> None:
+    from kneeclinic.study.run import _check_out_dir
+
+    study = parse_study(SPEC_EXAMPLE, tmp_path / "s.toml")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".lock").touch()
+    (out / "study.toml").write_text(SPEC_EXAMPLE)  # killed before study.json was written
+    _check_out_dir(study, out)
+    (out / "study.toml").write_text(SPEC_EXAMPLE + "\n# edited")
+    with pytest.raises(StudyError, match="is not empty and holds no study"):
+        _check_out_dir(study, out)

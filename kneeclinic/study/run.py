@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 from datetime import datetime, timezone
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -62,8 +63,18 @@ def _check_out_dir(study: Study, out: Path) -> None:
                 f"--out {out}: holds the results of another study file ({recorded.get('file', '?')}, "
                 f"sha256 {str(recorded.get('sha256', '?'))[:12]}); choose another --out to keep both"
             )
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and not _claim_started(study, out):
         raise StudyError(f"--out {out}: is not empty and holds no study; choose an empty or new folder")
+
+
+def _claim_started(study: Study, out: Path) -> bool:
+    """True for an empty folder, or one where a first run of this study was stopped while claiming it."""
+    entries = {p.name for p in out.iterdir()}
+    if not entries:
+        return True
+    copy = out / "study.toml"
+    ours = entries <= {".lock", "study.toml", ".study.toml.tmp"} and (not copy.exists() or copy.read_text(encoding="utf-8") == study.text)
+    return ours
 
 
 @contextmanager
@@ -83,7 +94,10 @@ def _locked(out: Path) -> Iterator[None]:
 def _claim(study: Study, out: Path) -> None:
     marker = out / MARKER
     if not marker.exists():
-        (out / "study.toml").write_text(study.text, encoding="utf-8")
+        copy = out / "study.toml"
+        tmp = out / ".study.toml.tmp"
+        tmp.write_text(study.text, encoding="utf-8")
+        os.replace(tmp, copy)
         write_json_atomic({"name": study.name, "file": str(study.path), "sha256": study.digest}, marker)
 
 
