@@ -11,7 +11,6 @@ Every failure (a bad setting, a plugin that raises while being built) ends as
 
 from __future__ import annotations
 
-import gc
 import threading
 from typing import Literal
 
@@ -20,48 +19,6 @@ from kneeclinic.live import LiveBuffer
 from kneeclinic.plugins import PluginRegistry
 from kneeclinic.runner import SessionResult, SessionRunner
 from kneeclinic.session import PreparedSession, SessionConfig, SessionSetupError, prepare_session, run_prepared
-
-class GcPause:
-    """Holds Python's cyclic garbage collector off while any real-time loop runs (process-wide, counted).
-
-    A full collection of a UI's heap takes 50-100 ms and holds the GIL throughout; the
-    control loop, in another thread of the same interpreter, would miss its deadlines
-    (and a controller interrupted mid-compute would exceed its budget and trip the
-    supervisor). So before a paced loop starts, the heap is collected once and frozen
-    (existing objects are never scanned again) and automatic collection is switched
-    off; when the last loop ends it is switched back on. Reference counting still frees
-    everything acyclic meanwhile; ``benchmarks/tui_deadline.py`` measures the effect.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._holders = 0
-        self._was_enabled = True
-
-    def acquire(self) -> None:
-        with self._lock:
-            if self._holders == 0:
-                self._was_enabled = gc.isenabled()
-                gc.collect()
-                gc.freeze()
-                gc.disable()
-            self._holders += 1
-
-    def release(self) -> None:
-        with self._lock:
-            self._holders -= 1
-            if self._holders == 0:
-                gc.unfreeze()
-                if self._was_enabled:
-                    gc.enable()
-
-    @property
-    def paused(self) -> bool:
-        return self._holders > 0
-
-
-GC_PAUSE = GcPause()
-"""The one process-wide pause every background session uses."""
 
 Phase = Literal["new", "preparing", "running", "finished", "failed", "cancelled"]
 
@@ -102,14 +59,7 @@ class BackgroundSession:
                 self.phase = "cancelled"
                 return None
             self.phase = "running"
-            pause_gc = self.config.realtime
-            if pause_gc:
-                GC_PAUSE.acquire()
-            try:
-                self.result = run_prepared(prepared, live=self.live, on_runner=self._attach)
-            finally:
-                if pause_gc:
-                    GC_PAUSE.release()
+            self.result = run_prepared(prepared, live=self.live, on_runner=self._attach)  # the runner pauses the GC
             self.phase = "finished"
             return self.result
         except SessionSetupError as exc:
@@ -175,4 +125,4 @@ class BackgroundSession:
         return self.closed.is_set()
 
 
-__all__ = ["GC_PAUSE", "BackgroundSession", "GcPause"]
+__all__ = ["BackgroundSession"]

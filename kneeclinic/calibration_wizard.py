@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from kneeclinic.api import CONTROL_PERIOD_S, DEVICE_RANGE_DEG, CalibrationTask, Plant, PlantContext, Reference
-from kneeclinic.background import GC_PAUSE
+from kneeclinic.gc_pause import GC_PAUSE
 from kneeclinic.calibration import HANGING_ANGLE_DEG, Calibration, CalibrationError
 from kneeclinic.clock import FastClock, LoopClock
 from kneeclinic.device import HoldReference
@@ -68,7 +68,7 @@ def _run_vented(
     """Start the plant, settle, then record ``seconds`` of (IMU angles, raw EMG) under the safe command.
 
     Garbage collection pauses while it records: a device link times out after tens of
-    milliseconds of silence (see :class:`kneeclinic.background.GcPause`).
+    milliseconds of silence (see :class:`kneeclinic.gc_pause.GcPause`).
     """
     GC_PAUSE.acquire()
     try:

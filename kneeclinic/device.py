@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from kneeclinic.api import CONTROL_PERIOD_S, Plant, PlantContext, Reference
-from kneeclinic.background import GC_PAUSE
+from kneeclinic.gc_pause import GC_PAUSE
 from kneeclinic.calibration import HANGING_ANGLE_DEG, Calibration
 from kneeclinic.clock import FastClock, LoopClock, WallClock
 from kneeclinic.emg import EmgPipeline
@@ -195,7 +195,7 @@ class SensorMonitor:
 
     def run(self) -> None:
         # A device link times out after tens of milliseconds of silence: no garbage
-        # collection pauses while it is open (see background.GcPause).
+        # collection pauses while it is open (see gc_pause.GcPause).
         GC_PAUSE.acquire()
         try:
             with connected(self.registry, self.settings, self.participant_id) as plant:

@@ -37,6 +37,7 @@ from kneeclinic.calibration import Calibration
 from kneeclinic.clock import FastClock, LoopClock
 from kneeclinic.emg import EmgPipeline
 from kneeclinic.errors import describe_exception
+from kneeclinic.gc_pause import GC_PAUSE
 from kneeclinic.live import LiveBuffer
 from kneeclinic.safety import SAFE_COMMAND, SafetyEvent, SafetyState, SafetySupervisor, RearmRefused
 
@@ -162,6 +163,16 @@ class SessionRunner:
     # ---------------------------------------------------------------------- loop
 
     def run(self) -> SessionResult:
+        """Run the session in the calling thread and return its result.
+
+        Python's cyclic garbage collector is held off meanwhile (:mod:`kneeclinic.gc_pause`):
+        a collection inside a controller's compute would cost it tens of milliseconds and
+        trip the supervisor, at moments that depend on what the process did before.
+        """
+        with GC_PAUSE.held():
+            return self._run()
+
+    def _run(self) -> SessionResult:
         dt = self.dt_s
         preview_offsets = dt * np.arange(self.preview_steps + 1)
         controller_ms = np.full(self.n_ticks, np.nan)

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneeclinic.background import GcPause, BackgroundSession
+from kneeclinic.background import BackgroundSession
+from kneeclinic.gc_pause import GcPause
 from kneeclinic.calibration import CalibrationError, HANGING_ANGLE_DEG
 from kneeclinic.calibration_wizard import (
     CalibrationDraft,

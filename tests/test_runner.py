@@ -226,3 +226,19 @@ def test_a_paced_simulation_times_the_controller_on_cpu_time() -> None:
     runner, _, _, rec = make(controller=Slow(at=5, ms=30.0, spin=False), duration=0.4, clock=WallClock(speed=4.0))
     runner.run()
     assert rec.events == []
+
+
+def test_the_cyclic_garbage_collector_is_held_off_while_the_loop_runs() -> None:
+    import gc
+
+    class Watching(Proportional):
+        def compute(self, observation: Observation) -> float:
+            self.gc_enabled = gc.isenabled()
+            return super().compute(observation)
+
+    controller = Watching()
+    assert gc.isenabled()
+    runner, _, _, _ = make(controller=controller, duration=0.5)
+    runner.run()
+    assert controller.gc_enabled is False
+    assert gc.isenabled()  # and back on afterwards
