@@ -11,10 +11,7 @@ later session file.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -25,6 +22,7 @@ import numpy as np
 
 from kneeclinic.api import CONTROL_PERIOD_S, CalibrationTask, Plant, PlantContext, Reference
 from kneeclinic.emg import EmgCalibration
+from kneeclinic.jsonio import read_json_object, write_json_atomic
 from kneeclinic.safety import SAFE_COMMAND
 
 HANGING_ANGLE_DEG = 90.0
@@ -111,24 +109,8 @@ def measure_calibration(plant: Plant, *, rest_s: float = 3.0, mvc_s: float = 3.0
 
 def save_calibration(calibration: Calibration, path: Path) -> None:
     """Write atomically (temporary file, then rename) so a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".calibration-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            json.dump(calibration.to_dict(), handle, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_json_atomic(calibration.to_dict(), path)
 
 
 def load_calibration(path: Path) -> Calibration:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    if not isinstance(data, dict):
-        raise CalibrationError(f"{path}: expected a JSON object")
-    return Calibration.from_dict(data, source=str(path))
+    return Calibration.from_dict(read_json_object(path, CalibrationError), source=str(path))

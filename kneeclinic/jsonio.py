@@ -30,6 +30,19 @@ def json_default(value: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
+def read_json_object(path: Path, error: type[Exception]) -> dict[str, Any]:
+    """A JSON object from ``path``; anything else raises ``error`` with a message naming the file."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise error(f"{path}: cannot read: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: expected a JSON object")
+    return data
+
+
 def write_json_atomic(data: Any, path: Path) -> None:
     """Write ``data`` as indented strict JSON through a temporary file and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -44,4 +57,4 @@ def write_json_atomic(data: Any, path: Path) -> None:
         raise
 
 
-__all__ = ["json_default", "json_safe", "write_json_atomic"]
+__all__ = ["json_default", "json_safe", "read_json_object", "write_json_atomic"]

@@ -15,10 +15,7 @@ lists, with the defaults and ``registered`` False, so no data is ever hidden.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -26,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from kneeclinic.api import DEVICE_RANGE_DEG
+from kneeclinic.jsonio import read_json_object, write_json_atomic
 from kneeclinic.safety import SafetyConfigError, SafetyLimits
 from kneeclinic.store.ids import DataLayout, InvalidParticipantId, validate_participant_id
 
@@ -122,18 +120,6 @@ def record_path(layout: DataLayout, pid: str) -> Path:
     return layout.participant_dir(pid) / RECORD_NAME
 
 
-def _write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".participant-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            json.dump(data, handle, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def create_participant(
     layout: DataLayout,
     pid: str,
@@ -158,13 +144,13 @@ def create_participant(
     path = record_path(layout, pid)
     if path.exists():
         raise ParticipantError(f"participant {pid!r} already exists ({path})")
-    _write_json_atomic(path, record.to_dict())
+    write_json_atomic(record.to_dict(), path)
     return record
 
 
 def save_participant(layout: DataLayout, record: Participant) -> None:
     """Write (or replace) a participant's record atomically."""
-    _write_json_atomic(record_path(layout, record.id), record.to_dict())
+    write_json_atomic(record.to_dict(), record_path(layout, record.id))
 
 
 def load_participant(layout: DataLayout, pid: str) -> Participant:
@@ -177,15 +163,7 @@ def load_participant(layout: DataLayout, pid: str) -> Participant:
         if layout.participant_dir(pid).is_dir():
             return Participant(id=pid, registered=False)
         raise ParticipantError(f"no participant {pid!r} under {layout.data_dir}")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ParticipantError(f"{path}: cannot read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise ParticipantError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    if not isinstance(data, dict):
-        raise ParticipantError(f"{path}: expected a JSON object")
-    record = Participant.from_dict(data, source=str(path))
+    record = Participant.from_dict(read_json_object(path, ParticipantError), source=str(path))
     if record.id != pid:
         raise ParticipantError(f"{path}: field 'id' = {record.id!r} does not match its folder {pid!r}")
     return record
