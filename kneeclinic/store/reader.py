@@ -36,7 +36,7 @@ from kneeclinic.store.schema import (
     NON_FAULT_EVENT_KINDS,
 )
 
-__all__ = ["SessionFile", "SessionFileError", "Event", "summarise", "format_inspection"]
+__all__ = ["SessionFile", "SessionFileError", "Event", "summarise", "summarise_session", "format_inspection"]
 
 
 class SessionFileError(ValueError):
@@ -468,11 +468,11 @@ def summarise(path: str | os.PathLike[str]) -> dict[str, Any]:
     percentiles. A figure that cannot be computed (or is NaN) is None.
     """
     with SessionFile.open(path) as session:
-        return _summarise_session(session)
+        return summarise_session(session)
 
 
-def _summarise_session(session: SessionFile) -> dict[str, Any]:
-    """:func:`summarise` for an open file."""
+def summarise_session(session: SessionFile) -> dict[str, Any]:
+    """:func:`summarise` for a file already open (to read more of it without opening it twice)."""
     meta = session.metadata
     control = session.control
     events = session.events
@@ -536,7 +536,7 @@ def format_inspection(path: str | os.PathLike[str], *, max_events: int = 20) -> 
     summary and the first ``max_events`` events. Raises SessionFileError.
     """
     with SessionFile.open(path) as session:
-        facts = _summarise_session(session)
+        facts = summarise_session(session)
         lines = [f"Session file {session.path}"]
         root = session.attrs("/")
         lines.append(

@@ -294,8 +294,13 @@ def findings(summary: Mapping[str, Any]) -> list[Finding]:
     table = table_personalization(summary, "passive")
     wins, total, parts = 0, 0, []
     for person in participants_of(summary):
-        pers = [row["personalized"][person].mean for row in table.values() if "personalized" in row and "non-personalized" in row and row["personalized"][person].n and row["non-personalized"][person].n]
-        non = [row["non-personalized"][person].mean for row in table.values() if "personalized" in row and "non-personalized" in row and row["personalized"][person].n and row["non-personalized"][person].n]
+        both = [
+            (row["personalized"][person], row["non-personalized"][person])
+            for row in table.values()
+            if "personalized" in row and "non-personalized" in row
+        ]
+        pairs = [(p.mean, n.mean) for p, n in both if p.n and n.n]  # protocols where both ran
+        pers, non = [p for p, _ in pairs], [n for _, n in pairs]
         if pers:
             total += 1
             good = _mean(pers) <= _mean(non)

@@ -46,11 +46,10 @@ def check_study(study: Study, registry: PluginRegistry) -> None:
         for j, protocol in enumerate(evaluation.protocols):
             _check_protocol(study, registry, protocol, f"evaluations[{i}].protocols[{j}]")
 
-    where_of = {id(p): f"participants[{i}].plant" for i, p in enumerate(study.participants)}
+    plants = [(f"participants[{i}].plant", p) for i, p in enumerate(study.participants)]
     if study.non_personalized is not None:
-        where_of[id(study.non_personalized)] = "non_personalized.participant.plant"
-    for person in study.cohort:
-        where = where_of[id(person)]
+        plants.append(("non_personalized.participant.plant", study.non_personalized))
+    for where, person in plants:
         try:
             plant, _ = registry.make_plant(
                 person.plant.name, {**person.plant.options, "participant": person.plant.participant}

@@ -18,13 +18,13 @@ redone; temporary leftovers of a crash are removed.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from kneeclinic.koopman.dataset import file_sha256
 from kneeclinic.koopman.model_file import ModelFileError, load_model, save_model
 from kneeclinic.plugins import PluginRegistry
 from kneeclinic.session import SessionConfig, prepare_session, run_prepared
@@ -39,14 +39,6 @@ Report = Callable[[str, dict[str, Any]], None]
 session or model finished; ``skipped`` says whether it was already there) and ``epoch``."""
 
 PARTIAL_SUFFIX = ".partial.h5"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def set_aside(path: Path) -> Path:
@@ -94,14 +86,16 @@ def session_is_done(path: Path, task: SessionTask, identity: str | None) -> bool
 
 
 def run_session_task(
-    task: SessionTask, out: Path, plan: StudyPlan, registry: PluginRegistry, *, report: Report
+    task: SessionTask, out: Path, plan: StudyPlan, registry: PluginRegistry, *, identity: str | None, report: Report
 ) -> None:
-    """Run one session into its planned file, unless a verified one is already there."""
+    """Run one session into its planned file, unless a verified one is already there.
+
+    ``identity``: that of the model file the task runs with (:func:`model_identity`), or None.
+    """
     final = out / task.file
     final.parent.mkdir(parents=True, exist_ok=True)
     partial = final.with_name(final.stem + PARTIAL_SUFFIX)
     partial.unlink(missing_ok=True)
-    identity = model_identity(out, plan, task)
     if session_is_done(final, task, identity):
         report("unit", {"what": str(task.file), "skipped": True})
         return
@@ -145,7 +139,7 @@ def model_is_done(path: Path, job: TrainJob, out: Path) -> bool:
     if info.get("config") != job.config.to_dict():
         return False
     trained_on = sorted(entry.get("sha256", "") for entry in info.get("provenance", []))
-    in_place = sorted(_sha256(out / f) for f in job.sessions)
+    in_place = sorted(file_sha256(out / f) for f in job.sessions)
     if trained_on != in_place:
         return False
     if job.init is not None:  # a nested model must have started from the no-EMG model now in place
@@ -195,8 +189,11 @@ def run_job(job: Job, out: Path, plan: StudyPlan, registry: PluginRegistry, *, r
         run_train_job(job, out, report=report)
         return
     assert isinstance(job, (CollectJob, EvaluateJob))
+    # a job's sessions all run with one model (or none): read its identity once
+    identity = model_identity(out, plan, job.sessions[0]) if job.sessions else None
     for task in job.sessions:
-        run_session_task(task, out, plan, registry, report=report)
+        assert task.model == job.sessions[0].model
+        run_session_task(task, out, plan, registry, identity=identity, report=report)
 
 
 __all__ = [

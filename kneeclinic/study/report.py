@@ -142,10 +142,9 @@ def write_report(summary: Mapping[str, Any], plan: StudyPlan, out: Path) -> Path
         )
         figures.prediction_error(ablations, fig_dir / "prediction-error.png")
         lines += ["![Prediction error by step](figures/prediction-error.png)", ""]
-        models = [m for m in summary["models"]]
         lines += _table(
             ["model", "epochs (best)", "EMG delay (ticks)", "train s"],
-            [[f"{m['participant']} {'EMG' if m['emg'] else 'no-EMG'}", f"{m['epochs']} ({m['best_epoch']})", str(m["delta"]), _f(m["train_seconds"], 1)] for m in models],
+            [[f"{m['participant']} {'EMG' if m['emg'] else 'no-EMG'}", f"{m['epochs']} ({m['best_epoch']})", str(m["delta"]), _f(m["train_seconds"], 1)] for m in summary["models"]],
         )
         examples = _examples(summary, plan, out)
         if examples:

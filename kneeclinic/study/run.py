@@ -12,7 +12,7 @@ import fcntl
 import json
 import os
 from datetime import datetime, timezone
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,7 +127,6 @@ def run_study(
     plugins_dirs: Sequence[Path] = (),
     progress: StudyProgress | None = None,
     report: bool = True,
-    stop_requested: Callable[[], bool] | None = None,
 ) -> StudyResult:
     """Check ``study``, run (or resume) it into ``out``, and write ``summary.json`` and the report."""
     if jobs < 1:
@@ -147,7 +146,6 @@ def run_study(
             registry=registry,
             plugins_dirs=plugins_dirs,
             progress=progress,
-            stop_requested=stop_requested,
         )
         batch_runs = _log_run(out, started_at, jobs, outcome)
         summary = build_summary(plan, out, outcome, batch_runs)

@@ -17,7 +17,7 @@ import multiprocessing
 import queue as queue_module
 import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,7 +107,6 @@ def run_plan(
     registry: PluginRegistry | None = None,
     plugins_dirs: Sequence[Path] = (),
     progress: StudyProgress | None = None,
-    stop_requested: Callable[[], bool] | None = None,
 ) -> ScheduleOutcome:
     """Run every job of ``plan`` into ``out``; see the module docstring."""
     progress = progress or SilentProgress()
@@ -141,10 +140,6 @@ def run_plan(
             if job is None:
                 break
             waiting.remove(job)
-            if stop_requested is not None and stop_requested():
-                outcome.skipped[job.key] = "the study was stopped"
-                progress.skipped(job, "the study was stopped")
-                continue
             progress.started(job)
             try:
                 run_job(job, out, plan, registry, report=lambda kind, details, job=job: progress.event(job, kind, details))
@@ -168,20 +163,13 @@ def run_plan(
         try:
             while waiting or running:
                 settle_blocked()
-                stopping = stop_requested is not None and stop_requested()
-                while not stopping and len(running) < jobs:
+                while len(running) < jobs:
                     job = next((j for j in waiting if ready(j)), None)
                     if job is None:
                         break
                     waiting.remove(job)
                     progress.started(job)
                     running[pool.submit(_run_in_worker, job, str(out), plan)] = job
-                if stopping and not running:
-                    for job in waiting:
-                        outcome.skipped[job.key] = "the study was stopped"
-                        progress.skipped(job, "the study was stopped")
-                    waiting.clear()
-                    break
                 if not running:
                     break
                 finished, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)
@@ -219,7 +207,7 @@ def _drain(events: Any, by_key: dict[str, Job], progress: StudyProgress) -> None
             key, kind, details = events.get_nowait()
         except queue_module.Empty:
             return
-        except (EOFError, OSError):  # the manager went away while stopping
+        except (EOFError, OSError):  # the queue was closed while stopping
             return
         progress.event(by_key[key], kind, details)
 

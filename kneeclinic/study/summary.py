@@ -18,7 +18,7 @@ from typing import Any
 import kneeclinic
 from kneeclinic.jsonio import write_json_atomic
 from kneeclinic.koopman.model_file import ModelFileError, load_model
-from kneeclinic.store.reader import SessionFile, SessionFileError, summarise
+from kneeclinic.store.reader import SessionFile, SessionFileError, summarise_session
 from kneeclinic.study.plan import SessionTask, StudyPlan, protocol_label
 from kneeclinic.study.scheduler import ScheduleOutcome
 
@@ -33,8 +33,8 @@ def run_entry(task: SessionTask, out: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
     try:
-        facts = summarise(path)
         with SessionFile.open(path) as session:
+            facts = summarise_session(session)
             meta = session.metadata
             status = (session.summary or {}).get("status", "incomplete")
     except (SessionFileError, OSError):
