@@ -23,7 +23,7 @@ from kneeclinic.koopman.model_file import ModelFileError, load_model
 from kneeclinic.safety import SafetyLimits
 from kneeclinic.store.reader import SessionFile, SessionFileError
 from kneeclinic.study import analysis, figures
-from kneeclinic.study.plan import StudyPlan
+from kneeclinic.study.plan import ModelKey, StudyPlan
 
 FIGURES = "figures"
 
@@ -66,10 +66,11 @@ def _examples(summary: Mapping[str, Any], plan: StudyPlan, out: Path) -> dict[st
     for entry in summary["models"]:
         if not entry["emg"] or entry["role"] != "personalized" or not entry["val_sessions"]:
             continue
-        folder = out / Path(entry["file"]).parent.parent / "sessions" / "collection"
+        trained_on = plan.model_job(ModelKey(entry["participant"], True)).sessions
+        held_out = [out / f for f in trained_on if f.name in set(entry["val_sessions"])]
         try:
             model = load_model(out / entry["file"])
-            sessions = load_sessions([folder / name for name in entry["val_sessions"]], spec=model.spec)
+            sessions = load_sessions(held_out, spec=model.spec)
         except (ModelFileError, DatasetError, OSError):
             continue
         windows = make_windows(sessions, model.spec)
