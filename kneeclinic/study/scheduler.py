@@ -132,6 +132,14 @@ def run_plan(
                 outcome.skipped[job.key] = reason
                 progress.skipped(job, reason)
 
+    def finished(job: Job, error: BaseException | None) -> None:
+        if error is None:
+            outcome.done.append(job.key)
+            progress.finished(job, None)
+        else:
+            outcome.failed[job.key] = describe_exception(error)
+            progress.finished(job, outcome.failed[job.key])
+
     if jobs <= 1:
         registry = registry or load_plugins(list(plugins_dirs))
         while waiting:
@@ -144,11 +152,9 @@ def run_plan(
             try:
                 run_job(job, out, plan, registry, report=lambda kind, details, job=job: progress.event(job, kind, details))
             except Exception as exc:
-                outcome.failed[job.key] = describe_exception(exc)
-                progress.finished(job, outcome.failed[job.key])
+                finished(job, exc)
             else:
-                outcome.done.append(job.key)
-                progress.finished(job, None)
+                finished(job, None)
         outcome.wall_s = time.perf_counter() - started_at
         return outcome
 
@@ -172,17 +178,10 @@ def run_plan(
                     running[pool.submit(_run_in_worker, job, str(out), plan)] = job
                 if not running:
                     break
-                finished, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)
+                done, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)
                 _drain(events, by_key, progress)
-                for future in finished:
-                    job = running.pop(future)
-                    error = future.exception()
-                    if error is None:
-                        outcome.done.append(job.key)
-                        progress.finished(job, None)
-                    else:
-                        outcome.failed[job.key] = describe_exception(error)
-                        progress.finished(job, outcome.failed[job.key])
+                for future in done:
+                    finished(running.pop(future), future.exception())
         except BaseException:
             # Ctrl-C or a crash here: stop the workers now; what they were writing is
             # left under temporary names, which a rerun removes and redoes
