@@ -47,12 +47,19 @@ def _stats(values: np.ndarray) -> dict[str, float]:
             "max": float(values.max())}
 
 
-def _start_emulator(participant: str) -> tuple[subprocess.Popen[str], str]:
-    from kneeclinic.priority import prefer_control_loop
+def _steal_s() -> float:
+    """CPU time the hypervisor took from this virtual machine so far (Linux ``/proc/stat``; 0 elsewhere)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
-    process = subprocess.Popen(  # the device: a microcontroller of its own, so scheduled like the loop where allowed
+
+def _start_emulator(participant: str) -> tuple[subprocess.Popen[str], str]:
+    process = subprocess.Popen(  # the device: it asks for real-time scheduling itself, as the loop does
         [sys.executable, "-m", "kneeclinic.cli.main", "emulate", "--participant", participant],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=prefer_control_loop,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     assert process.stdout is not None
     return process, process.stdout.readline().strip()
@@ -115,6 +122,7 @@ async def measure(args: argparse.Namespace, data_dir: Path) -> dict[str, Any]:
             screen = LiveSessionScreen(config, title="benchmark")
             await app.push_screen(screen)
             started = time.monotonic()
+            steal_before = _steal_s()
             next_switch = started + 20.0
             while screen.session is None or not screen.session.done:
                 await asyncio.sleep(0.05)
@@ -128,6 +136,7 @@ async def measure(args: argparse.Namespace, data_dir: Path) -> dict[str, Any]:
             if isinstance(app.screen, PatientViewScreen):
                 await pilot.press("v")
             session = screen.session
+            steal = _steal_s() - steal_before
             await pilot.pause()
     finally:
         device = _stop_emulator(emulator) if emulator is not None else None
@@ -151,6 +160,8 @@ async def measure(args: argparse.Namespace, data_dir: Path) -> dict[str, Any]:
         "host_tick_ms": _stats(result.tick_ms),
         "controller_ms": _stats(result.controller_ms),
         "cpus": os.cpu_count(),
+        "steal_s": round(steal, 2),
+        "realtime": result.realtime,
         "load_average_1min": os.getloadavg()[0],
     }
     if device is not None:

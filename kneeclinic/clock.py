@@ -15,6 +15,9 @@ from typing import Protocol
 class LoopClock(Protocol):
     """Paces the control loop."""
 
+    paced: bool
+    """True when ticks follow the wall clock (the loop then asks for real-time scheduling)."""
+
     def start(self) -> None:
         """Mark tick 0 as now."""
 
@@ -24,6 +27,8 @@ class LoopClock(Protocol):
 
 class FastClock:
     """Runs the loop as fast as the computer can (simulation, batch, tests)."""
+
+    paced = False
 
     def start(self) -> None:
         pass
@@ -40,6 +45,7 @@ class WallClock:
     """
 
     SPIN_S = 0.0005
+    paced = True
 
     def __init__(self, speed: float = 1.0) -> None:
         if not speed > 0:
@@ -75,6 +81,7 @@ class CancellableClock:
     def __init__(self, inner: LoopClock, cancel: threading.Event) -> None:
         self.inner = inner
         self.cancel = cancel
+        self.paced = getattr(inner, "paced", True)
 
     def start(self) -> None:
         self.inner.start()

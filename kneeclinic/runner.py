@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
+from contextlib import nullcontext
 import time
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
@@ -39,6 +40,7 @@ from kneeclinic.emg import EmgPipeline
 from kneeclinic.errors import describe_exception
 from kneeclinic.gc_pause import GC_PAUSE
 from kneeclinic.live import LiveBuffer
+from kneeclinic.priority import realtime_loop
 from kneeclinic.rejoin import RejoinReference
 from kneeclinic.safety import SAFE_COMMAND, SafetyEvent, SafetyState, SafetySupervisor, RearmRefused
 
@@ -73,6 +75,8 @@ class SessionResult:
     error: str | None = None
     armed_s: float = 0.0
     """Seconds the supervisor let the controller act (the RMSE is over these)."""
+    realtime: str = ""
+    """What a paced loop got from the computer (``kneeclinic.priority.RealtimeGrant``); empty when not paced."""
 
     @property
     def safety_trips(self) -> int:
@@ -126,6 +130,8 @@ class SessionRunner:
         # as append_control, append_emg and append_imu, for a fraction of the cost).
         self._append_tick = getattr(recorder, "append_tick", None)
         self.clock = clock or FastClock()
+        self.realtime = ""
+        """What a paced loop got from the computer (scheduling, CPU wake-up); empty until it runs, or when not paced."""
         # The controller's budget: wall-clock time against a real device, where a late tick
         # is late for the knee; CPU time against a simulation, where preemption by other
         # work must not change a seeded session's outcome (see docs/safety.md).
@@ -177,9 +183,14 @@ class SessionRunner:
 
         Python's cyclic garbage collector is held off meanwhile (:mod:`kneeclinic.gc_pause`):
         a collection inside a controller's compute would cost it tens of milliseconds and
-        trip the supervisor, at moments that depend on what the process did before.
+        trip the supervisor, at moments that depend on what the process did before. A loop
+        paced by the wall clock or a device also runs with real-time scheduling and the CPUs
+        kept awake where the computer permits (:func:`kneeclinic.priority.realtime_loop`);
+        ``realtime`` then says what it got.
         """
-        with GC_PAUSE.held():
+        paced = self.plant.paced_by_device or getattr(self.clock, "paced", True)
+        with GC_PAUSE.held(), (realtime_loop() if paced else nullcontext()) as grant:
+            self.realtime = grant.describe() if grant is not None else ""
             return self._run()
 
     def _run(self) -> SessionResult:
@@ -406,6 +417,7 @@ class SessionRunner:
             wall_s=time.perf_counter() - wall_start,
             error=error,
             armed_s=armed_ticks * self.dt_s,
+            realtime=self.realtime,
         )
         self.result = result
         if self.live is not None:

@@ -360,6 +360,7 @@ def summary_of(result: SessionResult) -> dict[str, Any]:
         "tick_ms_p99": result.tick_ms_p99,
         "wall_s": result.wall_s,
         "error": result.error or "",
+        "realtime": result.realtime,
     }
 
 

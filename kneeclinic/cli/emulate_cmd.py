@@ -7,11 +7,18 @@ plugin registry (plant ``simulated-leg`` unless ``--plant`` says otherwise).
 ``--device c`` serves the protocol from the C firmware core (``firmware/``, built
 with the system's C compiler on first use) instead of the Python emulator; the
 participant stays in Python either way.
+
+The emulator stands in for a microcontroller, which never pauses and never sleeps
+deeply: it serves with real-time scheduling and the CPUs kept awake where permitted
+(:func:`kneeclinic.priority.realtime_loop`), and with what it imported frozen out of
+Python's garbage collector (a full collection of those 80 000 objects took 47 ms, six
+ticks' worth of the host's window; the collector still runs for what the session makes).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import sys
@@ -23,6 +30,7 @@ from kneeclinic.cli.common import EXIT_OK, CliError, add_common_arguments, regis
 from kneeclinic.link.emulator import DeviceEmulator
 from kneeclinic.link.faults import FaultPlan, TimedFault
 from kneeclinic.link.pty_port import PtyPort
+from kneeclinic.priority import realtime_loop
 from kneeclinic.protocols import load_protocol
 
 
@@ -121,7 +129,11 @@ def run(args: argparse.Namespace) -> int:
             os.symlink(port.path, args.link)
         print(port.path, flush=True)
         log(f"serving {args.participant} on {port.path}; stop with Ctrl-C")
-        reason = emulator.serve(port.master_fd, stop)
+        gc.collect()
+        gc.freeze()
+        with realtime_loop() as grant:
+            log(f"scheduling: {grant.describe()}")
+            reason = emulator.serve(port.master_fd, stop)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -60,6 +60,7 @@ from kneeclinic.link.messages import (
 
 from .assembler import TickAssembler
 from .clock import DeviceClock
+from .usb_latency import LatencyTimer, LatencyTimerTooLong, ensure_low_latency
 
 LINK_ERRORS_FAULT = "link-errors"
 NO_COMMAND = 0xFFFFFFFF
@@ -115,6 +116,8 @@ class SerialPlant(Plant):
         """``time.monotonic()`` when the port failed (PlantDisconnected raised), or None."""
         self.link_down_after_ms: float | None = None
         """Silence (ms since the last intact message) when a frame first said ``connected=False``."""
+        self.usb_latency: LatencyTimer | None = None
+        """The USB adapter's latency timer as the connection found and left it (``usb_latency``), or None."""
         self._connect()
 
     # ------------------------------------------------------------------ link
@@ -124,6 +127,12 @@ class SerialPlant(Plant):
         except LinkLost as exc:
             raise PluginError(f"serial: {exc}") from None
         self._last_link = self._link  # its counters stay readable after close
+        try:
+            self.usb_latency = ensure_low_latency(self.port)
+        except LatencyTimerTooLong as exc:
+            self._link.close()
+            self._link = None
+            raise PluginError(f"serial: {exc}") from None
         self._lost = None
         nonce = random.randrange(1 << 32)
         deadline = time.monotonic() + self.connect_timeout_s
@@ -305,6 +314,7 @@ class SerialPlant(Plant):
             "protocol": f"{info.major}.{info.minor}" if info else "",
             "firmware": info.firmware if info else "",
             "emg_uv_per_lsb": float(info.emg_uv_per_lsb) if info else math.nan,
+            "usb_latency_timer": self.usb_latency.describe() if self.usb_latency is not None else "none (not an FTDI-style adapter)",
         }
 
     def link_stats(self) -> dict[str, Any]:
