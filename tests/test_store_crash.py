@@ -69,7 +69,10 @@ class Child:
     def _collect(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
-            appended, flushed, t = line.split()
+            fields = line.split()
+            if len(fields) != 3 or not line.endswith("\n"):
+                continue  # the last line, cut off by the SIGKILL
+            appended, flushed, t = fields
             with self._lock:
                 self.lines.append((int(appended), int(flushed), float(t)))
 

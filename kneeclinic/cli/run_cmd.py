@@ -157,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
         "events": [{"time_s": e.time_s, "kind": e.kind, "message": e.message} for e in result.events],
         "wall_s": result.wall_s,
         "realtime_factor": (result.duration_s / result.wall_s) if result.wall_s > 0 else None,
+        "realtime": result.realtime,
     }
     if args.json:
         print_json(json_safe(record))
