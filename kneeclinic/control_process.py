@@ -22,7 +22,9 @@ and the session file:
   (``kneeclinic recover``) while a real device's watchdog vents.
 
 The fast simulation (``realtime`` off on the simulated leg: tests, batch) has no
-deadline to protect and stays in a thread (:func:`session_job`).
+deadline to protect and stays in a thread (:func:`session_job`). The tuning step's relay
+test runs in a child the same way (:mod:`kneeclinic.tuning.process`), sharing
+:class:`ChildLink` (the UI's side), :class:`Forwarder` and :func:`obey` (the child's).
 """
 
 from __future__ import annotations
@@ -33,8 +35,9 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -79,7 +82,7 @@ def control_context() -> Any:
         if "forkserver" in multiprocessing.get_all_start_methods():
             context = multiprocessing.get_context("forkserver")
             plugins = sorted({ep.module for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)})
-            context.set_forkserver_preload([__name__, *plugins])
+            context.set_forkserver_preload([__name__, "kneeclinic.tuning.process", *plugins])
         else:
             context = multiprocessing.get_context("spawn")
         _context = context
@@ -146,6 +149,80 @@ def session_job(config: SessionConfig, registry: PluginRegistry, *, live: LiveBu
     return BackgroundSession(config, registry, live=live)
 
 
+class ChildLink:
+    """A control process and the pipe to it, seen from the UI's side (one per job).
+
+    :meth:`start` forks the process with the child's end of a pipe as its last argument
+    and starts a thread here that hands each message to ``on_message`` (which returns
+    True for the last one). When the pipe ends, ``on_closed(ended)`` is called once from
+    that thread: ``ended`` is False when the child vanished without its last message.
+    """
+
+    def __init__(self, on_message: Callable[[tuple[Any, ...]], bool], on_closed: Callable[[bool], None]) -> None:
+        self.on_message, self.on_closed = on_message, on_closed
+        self.conn: Connection | None = None
+        self.process: Any = None
+        self.thread: threading.Thread | None = None
+        self._send_lock = threading.Lock()
+
+    def start(self, target: Callable[..., None], args: tuple[Any, ...], *, name: str) -> str | None:
+        """Start the process and the receiving thread; a message for the clinician when it could not start."""
+        context = control_context()
+        parent_conn, child_conn = context.Pipe()
+        process = context.Process(target=target, args=(*args, child_conn), name=name, daemon=True)
+        try:
+            with _real_stderr():
+                process.start()
+        except Exception as exc:
+            parent_conn.close()
+            return f"the control loop could not be started: {describe_exception(exc)}"
+        finally:
+            child_conn.close()
+        self.process, self.conn = process, parent_conn
+        self.thread = threading.Thread(target=self._receive, name=f"{name}-link", daemon=True)
+        self.thread.start()
+        return None
+
+    def _receive(self) -> None:
+        assert self.conn is not None
+        ended = False
+        try:
+            while True:
+                try:
+                    message = self.conn.recv()
+                except (EOFError, OSError):
+                    break
+                if self.on_message(message):
+                    ended = True
+                    break
+        finally:
+            self.process.join(timeout=10.0)
+            self.on_closed(ended)
+
+    def send(self, command: str) -> None:
+        with self._send_lock:
+            if self.conn is None or self.conn.closed:
+                return
+            try:
+                self.conn.send(command)
+            except (OSError, ValueError):
+                pass  # the process has gone; the receiving thread reports it
+
+    def close(self) -> None:
+        with self._send_lock:
+            if self.conn is not None:
+                self.conn.close()
+
+    @property
+    def started(self) -> bool:
+        return self.conn is not None
+
+    @property
+    def pid(self) -> int | None:
+        """The control process's id (None before it started)."""
+        return self.process.pid if self.process is not None else None
+
+
 @dataclass(frozen=True)
 class PreparedView:
     """What the UI needs of a session prepared in the control process (the rest stays there)."""
@@ -165,9 +242,7 @@ class ProcessSession(BackgroundSession):
         if registry.recipe is None:
             raise ValueError("these plugins cannot be loaded in another process (no load recipe)")
         super().__init__(config, registry, live=live)
-        self._conn: Connection | None = None
-        self._send_lock = threading.Lock()
-        self._process: Any = None
+        self._link = ChildLink(self._handle, self._closed)
         self._messages: deque[str] = deque(maxlen=100)
         self._reference: Reference | None = None
 
@@ -175,31 +250,18 @@ class ProcessSession(BackgroundSession):
 
     def start(self) -> None:
         """Start the control process, and a thread here that receives what it sends."""
-        context = control_context()
-        ring = self.live.share(context)
-        parent_conn, child_conn = context.Pipe()
+        ring = self.live.share(control_context())
         self.phase = "preparing"
-        process = context.Process(
-            target=serve,
-            args=(self.config, self.registry.recipe, ring, self.live.capacity, child_conn),
-            name="kneeclinic-control",
-            daemon=True,
+        error = self._link.start(
+            serve, (self.config, self.registry.recipe, ring, self.live.capacity), name="kneeclinic-control"
         )
-        try:
-            with _real_stderr():
-                process.start()
-        except Exception as exc:
-            self._fail(f"the control loop could not be started: {describe_exception(exc)}")
+        if error is not None:
+            self._fail(error)
             self._release()
             return
-        finally:
-            child_conn.close()
-        self._process = process
-        self._conn = parent_conn
         if self._cancel.is_set():  # stopped or E-stopped before the process existed
             self._send("stop")
-        self._thread = threading.Thread(target=self._receive, name="kneeclinic-control-link", daemon=True)
-        self._thread.start()
+        self._thread = self._link.thread
 
     def run(self) -> SessionResult | None:
         """Run in the control process and wait for it; the result, or None on error or cancel."""
@@ -207,27 +269,14 @@ class ProcessSession(BackgroundSession):
         self.closed.wait()
         return self.result if self.phase == "finished" else None
 
-    def _receive(self) -> None:
-        assert self._conn is not None
-        ended = False
-        try:
-            while True:
-                try:
-                    message = self._conn.recv()
-                except (EOFError, OSError):
-                    break
-                if self._handle(message):
-                    ended = True
-                    break
-        finally:
-            self._process.join(timeout=10.0)
-            if not ended:
-                self._fail(LOST_PROCESS_MESSAGE)
-            elif self.result is not None:
-                self.live.finish(self.result.status)
-            elif self.phase == "failed":
-                self.live.finish("error")
-            self._release()
+    def _closed(self, ended: bool) -> None:
+        if not ended:
+            self._fail(LOST_PROCESS_MESSAGE)
+        elif self.result is not None:
+            self.live.finish(self.result.status)
+        elif self.phase == "failed":
+            self.live.finish("error")
+        self._release()
 
     def _fail(self, error: str) -> None:
         """End as failed, saying why (the child could not start, or it vanished)."""
@@ -238,9 +287,7 @@ class ProcessSession(BackgroundSession):
     def _release(self) -> None:
         """The last step however it ended: the ring back in this process, the pipe closed, the job done."""
         self.live.unshare()
-        with self._send_lock:
-            if self._conn is not None:
-                self._conn.close()
+        self._link.close()
         self.closed.set()
 
     def _handle(self, message: tuple[Any, ...]) -> bool:
@@ -283,23 +330,22 @@ class ProcessSession(BackgroundSession):
 
     # ------------------------------------------------------------- user actions
 
+    @property
+    def control_pid(self) -> int | None:
+        """The id of the process the loop runs in (None before it started)."""
+        return self._link.pid
+
     def _send(self, command: str) -> None:
-        with self._send_lock:
-            if self._conn is None or self._conn.closed:
-                return
-            try:
-                self._conn.send(command)
-            except (OSError, ValueError):
-                pass  # the process has gone; the receiving thread reports it
+        self._link.send(command)
 
     def estop(self) -> None:
         """E-stop: handed to the control process's supervisor at once (the safe state from its next tick)."""
-        if self._conn is None:
+        if not self._link.started:
             self._cancel.set()  # not started yet: it never will
         self._send("estop")
 
     def request_rearm(self) -> bool:
-        if self._conn is None or self.closed.is_set():
+        if not self._link.started or self.closed.is_set():
             return False
         self._send("rearm")
         return True
@@ -323,16 +369,11 @@ class ProcessSession(BackgroundSession):
 # ---------------------------------------------------------------------- the child
 
 
-class _Forwarder:
-    """Sends the UI what changed in the child's session since the last call."""
+class Forwarder:
+    """Sends the UI messages from a child's main thread, and notices when the UI has gone."""
 
-    def __init__(self, session: BackgroundSession, conn: Connection) -> None:
-        self.session = session
+    def __init__(self, conn: Connection) -> None:
         self.conn = conn
-        self.phase = ""
-        self.prepared_sent = False
-        self.events_sent = 0
-        self.reference: Reference | None = None
         self.parent_gone = False
 
     def send(self, message: tuple[Any, ...]) -> None:
@@ -342,6 +383,21 @@ class _Forwarder:
             self.conn.send(message)
         except (OSError, ValueError):
             self.parent_gone = True
+
+    def forward(self) -> None:
+        """Send what changed since the last call (every :data:`FORWARD_PERIOD_S`)."""
+
+
+class _Forwarder(Forwarder):
+    """Sends the UI what changed in the child's session since the last call."""
+
+    def __init__(self, session: BackgroundSession, conn: Connection) -> None:
+        super().__init__(conn)
+        self.session = session
+        self.phase = ""
+        self.prepared_sent = False
+        self.events_sent = 0
+        self.reference: Reference | None = None
 
     def forward(self) -> None:
         session = self.session
@@ -373,47 +429,69 @@ class _Forwarder:
                 self.send(("rejoin", self.reference.start_s, self.reference.from_deg))
 
 
-def serve(config: SessionConfig, recipe: LoadRecipe, ring: Any, capacity: int, conn: Connection) -> None:
-    """The control process: run one session, obey the UI's commands, report back, exit."""
+def enter_child(recipe: LoadRecipe, ring: Any, capacity: int, conn: Connection, what: str,
+                failed: Callable[[str], tuple[Any, ...]]) -> tuple[PluginRegistry, LiveBuffer] | None:
+    """A control process's first steps: real-time scheduling, the plugins, the shared ring.
+
+    None when the plugins cannot be loaded; the UI has then been sent ``failed(message)``.
+    """
     sys.setswitchinterval(CONTROL_SWITCH_INTERVAL_S)
     prefer_control_loop()
     try:
-        registry = recipe.load()
-        live = LiveBuffer.over(ring, capacity)
+        return recipe.load(), LiveBuffer.over(ring, capacity)
     except Exception as exc:
-        conn.send(("end", "failed", None, f"the plugins could not be loaded for the session: {describe_exception(exc)}"))
-        return
-    session = BackgroundSession(config, registry, live=live)
+        conn.send(failed(f"the plugins could not be loaded for {what}: {describe_exception(exc)}"))
+        return None
 
-    def on_terminate(signum: int, frame: Any) -> None:  # the UI's interpreter exiting: close the file first
-        session.estop()
-        session.stop()
+
+def stop_on_sigterm(estop: Callable[[], object], stop: Callable[[], object]) -> None:
+    """The UI's interpreter exiting terminates its children: E-stop and stop, so the file is closed first."""
+
+    def on_terminate(signum: int, frame: Any) -> None:
+        estop()
+        stop()
 
     signal.signal(signal.SIGTERM, on_terminate)
+
+
+def serve(config: SessionConfig, recipe: LoadRecipe, ring: Any, capacity: int, conn: Connection) -> None:
+    """The control process: run one session, obey the UI's commands, report back, exit."""
+    entered = enter_child(recipe, ring, capacity, conn, "the session", lambda message: ("end", "failed", None, message))
+    if entered is None:
+        return
+    registry, live = entered
+    session = BackgroundSession(config, registry, live=live)
+    stop_on_sigterm(session.estop, session.stop)
     forwarder = _Forwarder(session, conn)
     session.start()
     thread = session._thread
     assert thread is not None
-    while thread.is_alive():
+    obey(conn, thread.is_alive, {"estop": session.estop, "rearm": session.request_rearm, "stop": session.stop},
+         forwarder)
+    forwarder.send(("end", session.phase, session.result, session.error))
+
+
+def obey(conn: Connection, alive: Callable[[], bool], commands: Mapping[str, Callable[[], object]],
+         forwarder: Forwarder) -> None:
+    """A child's main thread until its job ends: each command from the UI to the job the moment it arrives,
+    and what changed sent up every :data:`FORWARD_PERIOD_S`. ``commands`` has ``estop`` and ``stop`` at
+    least: a UI that has gone (its pipe closed) gets both, since nobody watches the knee."""
+    while alive():
         if not forwarder.parent_gone and conn.poll(FORWARD_PERIOD_S):
             try:
                 command = conn.recv()
             except (EOFError, OSError):
-                forwarder.parent_gone = True  # the UI is gone: nobody watches the knee
-                session.estop()
-                session.stop()
+                forwarder.parent_gone = True
+                commands["estop"]()
+                commands["stop"]()
                 continue
-            if command == "estop":
-                session.estop()
-            elif command == "rearm":
-                session.request_rearm()
-            elif command == "stop":
-                session.stop()
+            action = commands.get(command)
+            if action is not None:
+                action()
         elif forwarder.parent_gone:
-            thread.join(FORWARD_PERIOD_S)
+            time.sleep(FORWARD_PERIOD_S)
         forwarder.forward()
     forwarder.forward()
-    forwarder.send(("end", session.phase, session.result, session.error))
 
 
 __all__ = [
@@ -421,12 +499,17 @@ __all__ = [
     "CONTROL_LOOP_ENV",
     "CONTROL_SWITCH_INTERVAL_S",
     "FORWARD_PERIOD_S",
+    "ChildLink",
+    "Forwarder",
     "PreparedView",
     "ProcessSession",
     "control_context",
     "control_loop_choice",
+    "enter_child",
+    "obey",
     "serve",
     "session_job",
+    "stop_on_sigterm",
     "wants_own_process",
     "warm_up",
 ]

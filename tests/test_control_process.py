@@ -6,6 +6,7 @@ writes. What crosses between them (the shared ring, the pipe) is checked from bo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -154,7 +155,7 @@ def test_a_control_process_that_dies_is_reported_and_its_file_left_for_recovery(
     job = ProcessSession(paced(data_dir, speed=1.0), registry)
     job.start()
     wait(lambda: job.live.snapshot().ticks > 10)
-    os.kill(job._process.pid, signal.SIGKILL)
+    os.kill(job.control_pid, signal.SIGKILL)
     assert job.closed.wait(20)
     assert job.phase == "failed" and job.error == LOST_PROCESS_MESSAGE
     assert job.live.snapshot().finished and job.live.snapshot().status == "error"
@@ -178,7 +179,7 @@ def test_the_loop_vents_and_closes_its_file_when_the_ui_dies(data_dir: Path) -> 
             job.start()
             while job.live.snapshot().ticks < 25:
                 time.sleep(0.01)
-            print(job._process.pid, flush=True)
+            print(job.control_pid, flush=True)
             os.kill(os.getpid(), signal.SIGKILL)
     """)
     ui = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
@@ -225,3 +226,36 @@ async def test_the_tui_runs_a_paced_session_in_its_own_process_and_space_stops_i
     with SessionFile.open(path) as session:
         assert session.summary["status"] == "stopped"
         assert [e.kind for e in session.events] == ["estop"]
+
+
+def test_the_tuning_test_runs_in_its_own_process_and_an_estop_there_refuses_it(data_dir: Path, registry) -> None:  # type: ignore[no-untyped-def]
+    from kneeclinic.tuning.process import ProcessTuningRun, tuning_job
+
+    base = SessionConfig(participant="P2", participant_id="T2", data_dir=data_dir, realtime=True, speed=10.0)
+    run = tuning_job(registry, base)
+    assert isinstance(run, ProcessTuningRun)
+    run.start()
+    wait(lambda: run.progress()["phase"] == "relay" or run.done, timeout_s=30)
+    assert run.progress()["elapsed_s"] > 0  # ticks arrive through the shared ring
+    run.estop()
+    assert run.finished.wait(20)
+    assert run.error is None and run.result is not None
+    assert not run.result.accepted and "estop" in run.result.reason
+    assert run.result.path is not None and run.result.path.exists()
+
+
+def test_the_tuning_test_in_its_own_process_gives_the_same_gains_as_in_a_thread(data_dir: Path, registry) -> None:  # type: ignore[no-untyped-def]
+    from kneeclinic.tuning.process import ProcessTuningRun
+    from kneeclinic.tuning.step import TuningRun
+
+    paced = SessionConfig(participant="P2", participant_id="T3", data_dir=data_dir, realtime=True, speed=20.0)
+    in_process = ProcessTuningRun(registry, paced)
+    result = in_process.run()
+    assert result is not None and result.accepted, (in_process.error, result and result.reason)
+    here = TuningRun(registry, dataclasses.replace(paced, realtime=False, participant_id="T4")).run()
+    assert here is not None and here.accepted
+    assert result.estimate is not None and here.estimate is not None
+    # the same seeded participant and the same test: the relay switches at the same ticks
+    assert result.estimate.cycles == here.estimate.cycles
+    assert result.gains is not None and here.gains is not None
+    assert result.gains.kp == pytest.approx(here.gains.kp, rel=1e-9)

@@ -9,6 +9,7 @@ from kneeclinic.device import DeviceSettings
 from kneeclinic.tui.app import KneeClinicApp
 from kneeclinic.tui.calibration import CalibrationScreen
 from kneeclinic.tui.confirm import ConfirmScreen
+from kneeclinic.tuning.process import ProcessTuningRun
 from tests.clinic_data import calibrate, participant, wait_for
 
 
@@ -55,6 +56,7 @@ async def test_an_estop_during_the_tuning_test_vents_and_refuses_it(data_dir: Pa
     async with app.run_test(size=(80, 24)) as pilot:
         screen = await open_tuning(pilot, app)
         await wait_for(lambda: screen.tuning is not None and screen.tuning.live.snapshot().ticks > 60)
+        assert isinstance(screen.tuning, ProcessTuningRun)  # at wall-clock pace: in its own control process
         await pilot.press("space")
         await wait_for(lambda: screen.running is None, timeout_s=20)
         await pilot.pause(0.2)

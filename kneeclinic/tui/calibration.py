@@ -44,6 +44,7 @@ from kneeclinic.live import LiveBuffer
 from kneeclinic.participants import ParticipantError, set_safe_range
 from kneeclinic.session import SessionConfig
 from kneeclinic.tui.base import app_of
+from kneeclinic.tuning.process import tuning_job
 from kneeclinic.tuning.step import TuningResult, TuningRun, accept_tuning, pid_defaults
 from kneeclinic.tui.confirm import ConfirmScreen
 from kneeclinic.tui.widgets import PlotView, SafetyBar, Series
@@ -408,7 +409,7 @@ class CalibrationScreen(Screen[None]):
 
     def _start_tuning(self, base: SessionConfig) -> None:
         app = app_of(self)
-        self.tuning = TuningRun(app.registry, base)
+        self.tuning = tuning_job(app.registry, base)  # its own process on a device or at wall-clock pace
         app.track(self.tuning)
         self.running = "PID tuning"
         self.set_result("tune", "running…")
