@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -9,8 +10,8 @@ import pytest
 
 from kneeclinic.api import PluginError
 from kneeclinic.plugins import PluginRegistry
-from kneeclinic_plugins.serial_plant import usb_latency
-from kneeclinic_plugins.serial_plant.usb_latency import (
+from kneeclinic.link import usb_latency
+from kneeclinic.link.usb_latency import (
     MAX_MS,
     TARGET_MS,
     LatencyTimerTooLong,
@@ -89,3 +90,23 @@ def test_the_serial_plant_lowers_the_timer_or_refuses_the_adapter(
         finally:
             plant.close()
         assert timer.read_text().strip() == "1"
+
+
+def test_ports_shows_an_adapters_latency_timer_without_changing_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from types import SimpleNamespace
+
+    from kneeclinic.cli import ports_cmd
+    from kneeclinic.cli.main import main
+
+    port, sysfs = _adapter(tmp_path, "ttyUSB5", 16)
+    fake = SimpleNamespace(device=port, description="FT232R USB UART", hwid="USB VID:PID=0403:6001", vid=0x0403,
+                           pid=0x6001, serial_number="A10K", manufacturer="FTDI")
+    monkeypatch.setattr(ports_cmd.list_ports, "comports", lambda: [fake])
+    monkeypatch.setattr(usb_latency, "SYSFS", sysfs)
+    assert main(["ports"]) == 0
+    assert "latency timer 16 ms: connecting sets it to 1 ms" in capsys.readouterr().out
+    assert main(["ports", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ports"][0]["latency_timer_ms"] == 16
+    assert (sysfs / "bus/usb-serial/devices/ttyUSB5/latency_timer").read_text().strip() == "16"  # only looked at

@@ -1,4 +1,9 @@
-"""``kneeclinic ports [--json]``: the serial ports this computer has (pyserial's ``list_ports``)."""
+"""``kneeclinic ports [--json]``: the serial ports this computer has (pyserial's ``list_ports``).
+
+For a USB serial adapter with a latency timer (FTDI-style, ``kneeclinic.link.usb_latency``)
+it also shows the timer, and whether connecting will have to lower it: the first thing to
+look at when a new device's commands arrive late.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ import argparse
 from serial.tools import list_ports
 
 from kneeclinic.cli.common import EXIT_OK, print_json
+from kneeclinic.link.usb_latency import MAX_MS, TARGET_MS, read_latency_timer
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -32,8 +38,18 @@ def available_ports() -> list[dict[str, str | int | None]]:
             "pid": info.pid,
             "serial_number": info.serial_number,
             "manufacturer": info.manufacturer,
+            "latency_timer_ms": read_latency_timer(info.device),
         })
     return ports
+
+
+def latency_note(timer_ms: int | None) -> str:
+    """What the port's latency timer means for a session, in a few words (empty: no such timer)."""
+    if timer_ms is None:
+        return ""
+    if timer_ms <= MAX_MS:
+        return f"  latency timer {timer_ms} ms"
+    return f"  latency timer {timer_ms} ms: connecting sets it to {TARGET_MS} ms, or asks an administrator to"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,5 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if not ports:
         print("no serial ports found (an emulator's pty is not listed: use the path `kneeclinic emulate` prints)")
     for port in ports:
-        print(f"{port['device']:<24} {port['description']}  [{port['hwid']}]")
+        timer = port["latency_timer_ms"]
+        print(f"{port['device']:<24} {port['description']}  [{port['hwid']}]"
+              f"{latency_note(timer if isinstance(timer, int) else None)}")
     return EXIT_OK

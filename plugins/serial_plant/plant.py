@@ -60,7 +60,7 @@ from kneeclinic.link.messages import (
 
 from .assembler import TickAssembler
 from .clock import DeviceClock
-from .usb_latency import LatencyTimer, LatencyTimerTooLong, ensure_low_latency
+from kneeclinic.link.usb_latency import LatencyTimer, LatencyTimerTooLong, ensure_low_latency
 
 LINK_ERRORS_FAULT = "link-errors"
 NO_COMMAND = 0xFFFFFFFF

@@ -54,6 +54,17 @@ def latency_timer_file(port: str, sysfs: Path | None = None) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
+def read_latency_timer(port: str, sysfs: Path | None = None) -> int | None:
+    """The adapter's latency timer in milliseconds, or None when the port has none (or it cannot be read)."""
+    path = latency_timer_file(port, sysfs)
+    if path is None:
+        return None
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
 def ensure_low_latency(port: str, sysfs: Path | None = None) -> LatencyTimer | None:
     """Check the adapter's latency timer and lower it if needed; None when the port has no such timer.
 
@@ -61,12 +72,9 @@ def ensure_low_latency(port: str, sysfs: Path | None = None) -> LatencyTimer | N
     file cannot be written.
     """
     path = latency_timer_file(port, sysfs)
-    if path is None:
-        return None
-    try:
-        found = int(path.read_text().strip())
-    except (OSError, ValueError):
-        return None  # unreadable: nothing known to check against
+    found = read_latency_timer(port, sysfs)
+    if path is None or found is None:
+        return None  # no timer, or unreadable: nothing known to check against
     if found <= MAX_MS:
         return LatencyTimer(path, found, found)
     try:
