@@ -144,6 +144,11 @@ class LiveBuffer:
 
     # ------------------------------------------------------------ reading
 
+    @property
+    def ticks(self) -> int:
+        """Ticks pushed so far: one read of the header, no copy and no lock (a progress line needs no more)."""
+        return int(self._header[_TICKS])
+
     def events_since(self, count: int) -> list[SafetyEvent]:
         """The events after the first ``count`` (what a forwarder has not sent yet)."""
         with self._lock:

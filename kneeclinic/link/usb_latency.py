@@ -54,15 +54,17 @@ def latency_timer_file(port: str, sysfs: Path | None = None) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
-def read_latency_timer(port: str, sysfs: Path | None = None) -> int | None:
-    """The adapter's latency timer in milliseconds, or None when the port has none (or it cannot be read)."""
-    path = latency_timer_file(port, sysfs)
-    if path is None:
-        return None
+def _read_ms(path: Path) -> int | None:
     try:
         return int(path.read_text().strip())
     except (OSError, ValueError):
         return None
+
+
+def read_latency_timer(port: str, sysfs: Path | None = None) -> int | None:
+    """The adapter's latency timer in milliseconds, or None when the port has none (or it cannot be read)."""
+    path = latency_timer_file(port, sysfs)
+    return _read_ms(path) if path is not None else None
 
 
 def ensure_low_latency(port: str, sysfs: Path | None = None) -> LatencyTimer | None:
@@ -72,15 +74,17 @@ def ensure_low_latency(port: str, sysfs: Path | None = None) -> LatencyTimer | N
     file cannot be written.
     """
     path = latency_timer_file(port, sysfs)
-    found = read_latency_timer(port, sysfs)
+    found = _read_ms(path) if path is not None else None
     if path is None or found is None:
         return None  # no timer, or unreadable: nothing known to check against
     if found <= MAX_MS:
         return LatencyTimer(path, found, found)
     try:
         path.write_text(f"{TARGET_MS}\n")
-        now = int(path.read_text().strip())
-    except (OSError, ValueError):
+    except OSError:
+        pass
+    now = _read_ms(path)
+    if now is None:
         now = found
     if now > MAX_MS:
         raise LatencyTimerTooLong(

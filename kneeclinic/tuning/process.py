@@ -100,7 +100,7 @@ class ProcessTuningRun(TuningRun):
 
     def progress(self) -> dict[str, Any]:
         out = dict(self._progress)
-        out["elapsed_s"] = self.live.snapshot().ticks * 0.02
+        out["elapsed_s"] = self.live.ticks * 0.02
         out["finished"] = self.finished.is_set()
         return out
 

@@ -288,10 +288,9 @@ class TuningRun:
 
     def progress(self) -> dict[str, Any]:
         """Where the test is: ``phase`` (settle/probe/relay/done), ``elapsed_s``, ``cycles`` of those needed."""
-        snapshot = self.live.snapshot()
         return {
             "phase": self.controller.phase,
-            "elapsed_s": snapshot.ticks * 0.02,
+            "elapsed_s": self.live.ticks * 0.02,
             "max_s": TUNING_MAX_S,
             "cycles": max(0, len(self.controller.log.upward_switches_s) - 1),
             "cycles_needed": self.settings.cycles,

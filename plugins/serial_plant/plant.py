@@ -57,10 +57,10 @@ from kneeclinic.link.messages import (
     Stop,
     fault_names,
 )
+from kneeclinic.link.usb_latency import LatencyTimer, LatencyTimerTooLong, ensure_low_latency
 
 from .assembler import TickAssembler
 from .clock import DeviceClock
-from kneeclinic.link.usb_latency import LatencyTimer, LatencyTimerTooLong, ensure_low_latency
 
 LINK_ERRORS_FAULT = "link-errors"
 NO_COMMAND = 0xFFFFFFFF
