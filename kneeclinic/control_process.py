@@ -250,6 +250,10 @@ class ProcessSession(BackgroundSession):
 
     def start(self) -> None:
         """Start the control process, and a thread here that receives what it sends."""
+        if self._cancel.is_set():  # E-stopped or stopped before it started: it never will, as in a thread
+            self.phase = "cancelled"
+            self.closed.set()
+            return
         ring = self.live.share(control_context())
         self.phase = "preparing"
         error = self._link.start(
@@ -259,7 +263,7 @@ class ProcessSession(BackgroundSession):
             self._fail(error)
             self._release()
             return
-        if self._cancel.is_set():  # stopped or E-stopped before the process existed
+        if self._cancel.is_set():  # stopped or E-stopped while the process was being started
             self._send("stop")
         self._thread = self._link.thread
 

@@ -259,3 +259,15 @@ def test_the_tuning_test_in_its_own_process_gives_the_same_gains_as_in_a_thread(
     assert result.estimate.cycles == here.estimate.cycles
     assert result.gains is not None and here.gains is not None
     assert result.gains.kp == pytest.approx(here.gains.kp, rel=1e-9)
+
+
+def test_an_estop_before_the_tuning_process_starts_means_it_never_moves(data_dir: Path, registry) -> None:  # type: ignore[no-untyped-def]
+    from kneeclinic.tuning.process import ProcessTuningRun
+
+    run = ProcessTuningRun(registry, SessionConfig(participant="P2", participant_id="T5", data_dir=data_dir,
+                                                   realtime=True, speed=10.0))
+    run.estop()
+    run.start()
+    assert run.finished.wait(5) and run.done
+    assert run.result is None and run.error == "cancelled before the test started"
+    assert not list((data_dir / "participants" / "T5").rglob("*.h5"))

@@ -50,6 +50,10 @@ class ProcessTuningRun(TuningRun):
         self._progress: dict[str, Any] = {**super().progress(), "phase": "starting"}
 
     def start(self) -> None:
+        if self._cancel.is_set():  # E-stopped or stopped before it started: it never will, as in a thread
+            self.error = "cancelled before the test started"
+            self.finished.set()
+            return
         ring = self.live.share(control_context())
         error = self._link.start(
             serve_tuning, (self.base, self.registry.recipe, ring, self.live.capacity), name="kneeclinic-tuning"
@@ -58,7 +62,7 @@ class ProcessTuningRun(TuningRun):
             self.error = error
             self._release()
             return
-        if self._cancel.is_set():  # stopped or E-stopped before the process existed
+        if self._cancel.is_set():  # stopped or E-stopped while the process was being started
             self._link.send("stop")
 
     def run(self) -> Any:
