@@ -42,7 +42,7 @@ from kneeclinic.gc_pause import GC_PAUSE
 from kneeclinic.live import LiveBuffer
 from kneeclinic.priority import realtime_loop
 from kneeclinic.rejoin import RejoinReference
-from kneeclinic.safety import SAFE_COMMAND, SafetyEvent, SafetyState, SafetySupervisor, RearmRefused
+from kneeclinic.safety import SAFE_COMMAND, SIMULATION_BUDGET_TICKS, SafetyEvent, SafetyState, SafetySupervisor, RearmRefused
 
 SessionStatus = Literal["completed", "stopped", "faulted"]
 
@@ -136,6 +136,8 @@ class SessionRunner:
         # is late for the knee; CPU time against a simulation, where preemption by other
         # work must not change a seeded session's outcome (see docs/safety.md).
         self._compute_time = time.perf_counter if plant.paced_by_device else time.thread_time
+        # ... and over the budget on one tick against a device, on several in a row against a simulation
+        self._budget_ticks = 1 if plant.paced_by_device else SIMULATION_BUDGET_TICKS
         self.live = live
         self.preview_steps = preview_steps
         self.stop_after_fault_s = stop_after_fault_s
@@ -273,6 +275,7 @@ class SessionRunner:
                 reference_deg=reference_now,
                 controller_error=controller_error,
                 controller_ms=c_ms,
+                budget_ticks=self._budget_ticks,
             )
             previous_duty = command.duty
             state = sup.state

@@ -112,6 +112,16 @@ class ActuatorCommand:
 
 SAFE_COMMAND = ActuatorCommand(duty=0.0, vent=True)
 
+SIMULATION_BUDGET_TICKS = 3
+"""Against a simulation, the controller trips its budget only when over it on this many ticks in a row.
+
+Nothing physical waits for a simulated tick, so the budget there asks whether the controller
+is too slow, and a slow controller is slow on every tick. One tick's CPU time can be inflated
+by the machine, and a seeded session's outcome must not depend on that: on a loaded shared
+virtual machine, 3 seeded KMPC sessions of a CI run (ticks under 1 ms; the longest controller
+tick in the 1050 session files of a full test run here was 1.9 ms) ended faulted, and no rerun reproduced it; the budget
+is the only check of a simulated session that depends on the machine."""
+
 
 @dataclass
 class _Motion:
@@ -154,6 +164,7 @@ class SafetySupervisor:
         self._last_reference = math.nan
         self._last_frame_ok = True
         self._last_fault: tuple[str, str] | None = None
+        self._ticks_over_budget = 0
 
     # ------------------------------------------------------------------ user actions
 
@@ -178,6 +189,7 @@ class SafetySupervisor:
         self._last_duty = 0.0
         self._motion = _Motion()
         self._divergence.reset()
+        self._ticks_over_budget = 0
         self.events.append(SafetyEvent(time_s, "rearmed", "re-armed by the user"))
 
     # --------------------------------------------------------------------- per tick
@@ -249,10 +261,14 @@ class SafetySupervisor:
         reference_deg: float,
         controller_error: str | None = None,
         controller_ms: float = 0.0,
+        budget_ticks: int = 1,
     ) -> ActuatorCommand:
         """Turn the controller's duty into what the plant may receive this tick.
 
         ``duty`` is None when the controller raised; ``controller_error`` then says what.
+        ``controller_ms`` is the controller's compute time this tick; the session trips when
+        it exceeds the budget on ``budget_ticks`` ticks in a row (1 against a real device:
+        any late tick is late for the knee; see :data:`SIMULATION_BUDGET_TICKS`).
         """
         if self._estop_requested.is_set() and self.state is SafetyState.ARMED:
             self._estop_requested.clear()
@@ -264,11 +280,15 @@ class SafetySupervisor:
             self.trip(time_s, "controller-error", f"the controller failed: {controller_error}")
         elif duty is None or not math.isfinite(duty) or abs(duty) > 1.0 + 1e-9:
             self.trip(time_s, "invalid-command", f"the controller returned an invalid duty {duty!r} (must be in [-1, 1])")
-        elif controller_ms > self.limits.controller_budget_ms:
+        elif self._over_budget(controller_ms, budget_ticks):
+            budget = self.limits.controller_budget_ms
             self.trip(
                 time_s,
                 "deadline-missed",
-                f"the controller took {controller_ms:.1f} ms (budget {self.limits.controller_budget_ms:.0f} ms)",
+                f"the controller took {controller_ms:.1f} ms (budget {budget:.0f} ms)"
+                if budget_ticks == 1
+                else f"the controller took longer than its budget of {budget:.0f} ms on {budget_ticks} ticks in a row "
+                f"(the last {controller_ms:.1f} ms)",
             )
         if self.state is SafetyState.ARMED:
             diverged = self._divergence.update(angle_deg - reference_deg)
@@ -286,6 +306,13 @@ class SafetySupervisor:
             return SAFE_COMMAND
         self._last_duty = limited
         return ActuatorCommand(duty=limited, vent=False)
+
+    def _over_budget(self, controller_ms: float, budget_ticks: int) -> bool:
+        if controller_ms > self.limits.controller_budget_ms:
+            self._ticks_over_budget += 1
+        else:
+            self._ticks_over_budget = 0
+        return self._ticks_over_budget >= budget_ticks
 
     def _check_implausible(self, time_s: float, duty: float, angle_deg: float) -> None:
         """Sustained large commands with no motion in response: a disconnected tube, a jam."""

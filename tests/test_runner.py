@@ -15,7 +15,7 @@ from kneeclinic.divergence import DivergenceLimits
 from kneeclinic.emg import EmgCalibration
 from kneeclinic.live import LiveBuffer
 from kneeclinic.runner import SessionRunner
-from kneeclinic.safety import SafetyLimits, SafetyState, SafetySupervisor
+from kneeclinic.safety import SIMULATION_BUDGET_TICKS, SafetyLimits, SafetyState, SafetySupervisor
 from tests.plants import LagKnee
 
 
@@ -183,14 +183,14 @@ def test_runner_in_its_own_thread_publishes_live_data() -> None:
 
 
 class Slow(Proportional):
-    """Takes ``ms`` at tick ``at``: spinning on the CPU, or sleeping (blocked, no CPU)."""
+    """Takes ``ms`` on ``ticks`` ticks from tick ``at`` on: spinning on the CPU, or sleeping (blocked, no CPU)."""
 
-    def __init__(self, at: int, ms: float, *, spin: bool) -> None:
+    def __init__(self, at: int, ms: float, *, spin: bool, ticks: int = 1) -> None:
         super().__init__()
-        self.at, self.ms, self.spin = at, ms, spin
+        self.at, self.ms, self.spin, self.ticks = at, ms, spin, ticks
 
     def compute(self, observation: Observation) -> float:
-        if observation.tick == self.at:
+        if self.at <= observation.tick < self.at + self.ticks:
             if self.spin:
                 end = time.thread_time() + self.ms / 1000.0
                 while time.thread_time() < end:
@@ -200,12 +200,23 @@ class Slow(Proportional):
         return super().compute(observation)
 
 
-def test_a_controller_over_its_cpu_budget_trips_in_a_fast_session() -> None:
-    runner, _, _, rec = make(controller=Slow(at=10, ms=25.0, spin=True), duration=2.0)
+def test_a_controller_over_its_cpu_budget_tick_after_tick_trips_in_a_fast_session() -> None:
+    runner, _, _, rec = make(controller=Slow(at=10, ms=25.0, spin=True, ticks=100), duration=2.0)
     result = runner.run()
     assert [e[1] for e in rec.events] == ["deadline-missed"]
-    assert rec.events[0][0] == pytest.approx(10 * 0.02)
-    assert result.controller_ms[10] >= 25.0
+    # the third tick over the budget in a row: 60 ms of simulated time, however loaded the machine
+    assert rec.events[0][0] == pytest.approx((10 + SIMULATION_BUDGET_TICKS - 1) * 0.02)
+    assert f"on {SIMULATION_BUDGET_TICKS} ticks in a row" in rec.events[0][2]
+    assert all(result.controller_ms[10 : 10 + SIMULATION_BUDGET_TICKS] >= 25.0)
+
+
+def test_one_tick_over_the_budget_does_not_change_a_simulated_session() -> None:
+    # what a loaded machine can do to one tick's CPU time (and, twice in a row, still not a slow controller)
+    for ticks in (1, SIMULATION_BUDGET_TICKS - 1):
+        runner, _, _, rec = make(controller=Slow(at=10, ms=25.0, spin=True, ticks=ticks), duration=1.0)
+        result = runner.run()
+        assert rec.events == [] and result.status == "completed"
+        assert result.controller_ms[10] >= 25.0
 
 
 def test_a_simulated_session_times_the_controller_on_cpu_time_so_load_cannot_change_it() -> None:
@@ -222,6 +233,7 @@ def test_a_session_on_a_real_device_times_the_controller_on_the_wall_clock() -> 
     runner, _, _, rec = make(plant=device, controller=Slow(at=5, ms=30.0, spin=False), duration=0.4)
     runner.run()
     assert [e[1] for e in rec.events] == ["deadline-missed"]
+    assert rec.events[0][0] == pytest.approx(5 * 0.02)  # the one late tick: no second chance on hardware
 
 
 def test_a_paced_simulation_times_the_controller_on_cpu_time() -> None:

@@ -45,6 +45,7 @@ def tick(
     reference: float = 100.0,
     controller_error: str | None = None,
     controller_ms: float = 0.1,
+    budget_ticks: int = 1,
     **frame_faults,
 ):
     """One control tick through the supervisor: sensors first, then the command."""
@@ -52,7 +53,7 @@ def tick(
     sup.check_sensors(t, frame(t, angle, **frame_faults), angle)
     return sup.command(
         t, duty, angle_deg=angle, reference_deg=reference,
-        controller_error=controller_error, controller_ms=controller_ms,
+        controller_error=controller_error, controller_ms=controller_ms, budget_ticks=budget_ticks,
     )
 
 
@@ -167,6 +168,21 @@ def test_missed_deadline_budget_trips() -> None:
     assert sup.state is SafetyState.ARMED
     tick(sup, 1, 100.0, 0.1, controller_ms=6.0)
     assert kinds(sup) == ["deadline-missed"]
+
+
+def test_a_budget_of_several_ticks_trips_only_on_that_many_overruns_in_a_row() -> None:
+    sup = SafetySupervisor(SafetyLimits(controller_budget_ms=5.0))
+    for k, ms in enumerate([6.0, 6.0, 1.0, 6.0, 6.0, 1.0]):  # never three in a row
+        tick(sup, k, 100.0, 0.1, controller_ms=ms, budget_ticks=3)
+    assert sup.state is SafetyState.ARMED and sup.events == []
+    for k in range(6, 9):
+        tick(sup, k, 100.0, 0.1, controller_ms=7.5, budget_ticks=3)
+    assert kinds(sup) == ["deadline-missed"] and sup.events[0].time_s == pytest.approx(8 * DT)
+    assert "on 3 ticks in a row (the last 7.5 ms)" in sup.events[0].message
+    sup.rearm(9 * DT)  # the count starts again: two more overruns are not three
+    for k in range(10, 12):
+        tick(sup, k, 100.0, 0.1, controller_ms=7.5, budget_ticks=3)
+    assert sup.state is SafetyState.ARMED
 
 
 def test_plant_disconnection_and_device_faults_trip() -> None:
