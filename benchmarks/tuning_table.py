@@ -8,7 +8,12 @@ default gains and with the tuned ones, through the real session path. Prints a M
 table: RMSE mean over seeds (degrees), sessions with a safety event, the test's duration
 and knee range, and the tuned gains.
 
-    python benchmarks/tuning_table.py [--seeds 3] [--draws 5] [--duration 60]
+``--hardware`` adds devices the rule was never chosen on: each actuator of :data:`HARDWARE`
+(pumps, motors, tubing and straps built differently from the simulator's) on each of the
+``--hardware-draws`` random participants (by default random:10-13, draws that the rule's
+choice did not see either).
+
+    python benchmarks/tuning_table.py [--seeds 3] [--draws 5] [--duration 60] [--hardware [--hardware-draws 10:14]]
 """
 
 from __future__ import annotations
@@ -24,6 +29,17 @@ from kneeclinic.session import SessionConfig, run_session
 from kneeclinic.tuning.step import pid_defaults, run_tuning
 
 STRONG = Path(__file__).resolve().parents[1] / "plugins" / "simulated_leg" / "example-strong-actuator.toml"
+HARDWARE: dict[str, dict[str, float]] = {
+    "strong": {"pump_fill_flow_lps": 1.2, "pump_vacuum_flow_lps": 1.05, "pump_spinup_s": 0.15,
+               "pump_spindown_s": 0.12, "dead_volume_l": 0.8},  # example-strong-actuator.toml
+    "weak pump": {"pump_fill_flow_lps": 0.25, "pump_vacuum_flow_lps": 0.22, "dead_volume_l": 0.15},
+    "long tubing": {"dead_volume_l": 0.6, "pump_spinup_s": 0.10, "pump_spindown_s": 0.08},
+    "fast pump": {"pump_fill_flow_lps": 1.0, "pump_vacuum_flow_lps": 0.9},
+    "wide deadband": {"pump_deadband": 0.25, "pump_flow_exponent": 1.2},
+    "slow motor": {"pump_spinup_s": 0.12, "pump_spindown_s": 0.10},
+    "soft strap": {"strap_stiffness_nm_per_rad": 50.0, "dead_volume_l": 0.4},
+}
+"""Actuators built differently from the simulator's (every key: ``docs/simulated-participant.md``)."""
 
 
 def main() -> None:
@@ -31,15 +47,25 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--draws", type=int, default=5)
     parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--hardware", action="store_true", help="add every actuator of HARDWARE on other draws")
+    parser.add_argument("--hardware-draws", default="10:14", help="random draws START:STOP for --hardware")
     args = parser.parse_args()
     registry = load_plugins()
     defaults = pid_defaults(registry)
     plants: list[tuple[str, str, dict[str, str]]] = [(p, p, {}) for p in ("P1", "P2", "P3", "P4", "P5", "D0")]
     plants += [(f"random:{s}", f"random:{s}", {}) for s in range(args.draws)]
     plants += [(f"{p} strong", p, {"params": str(STRONG)}) for p in ("P1", "P3")]
+    hardware_dir = tempfile.TemporaryDirectory()
+    if args.hardware:
+        start, stop = (int(x) for x in args.hardware_draws.split(":"))
+        for name, parameters in HARDWARE.items():
+            params = Path(hardware_dir.name) / f"{name.replace(' ', '-')}.toml"
+            params.write_text("[parameters]\n" + "".join(f"{k} = {v}\n" for k, v in parameters.items()))
+            plants += [(f"random:{s} {name}", f"random:{s}", {"params": str(params)}) for s in range(start, stop)]
     print("| participant | gains | kp | ki | kd | passive RMSE | active RMSE | sessions tripped | test s | knee range deg |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    totals: dict[str, list[float]] = {"default-passive": [], "tuned-passive": [], "default-active": [], "tuned-active": []}
+    results: dict[str, dict[str, tuple[float, float, int]]] = {}
+    """label -> gains name -> (passive RMSE, active RMSE, sessions tripped)"""
     with tempfile.TemporaryDirectory() as tmp:
         for label, participant, options in plants:
             pid = label.replace(":", "-").replace(" ", "-")
@@ -60,9 +86,7 @@ def main() -> None:
                         _, result = run_session(config, registry)
                         rmse[mode].append(result.rmse_deg)
                         tripped += result.safety_trips > 0
-                if "strong" not in label:
-                    totals[f"{name}-passive"].append(float(np.mean(rmse["passive"])))
-                    totals[f"{name}-active"].append(float(np.mean(rmse["active"])))
+                results.setdefault(label, {})[name] = (float(np.mean(rmse["passive"])), float(np.mean(rmse["active"])), tripped)
                 test = (f"{tuning.duration_s:.1f}", f"{tuning.knee_range_deg[0]:.1f}-{tuning.knee_range_deg[1]:.1f}")
                 if name == "default":
                     test = ("", "")
@@ -72,11 +96,32 @@ def main() -> None:
                       f"{tripped} of {2 * args.seeds} | {test[0]} | {test[1]} |", flush=True)
             if not tuning.accepted:
                 print(f"| {label} | refused: {tuning.reason} | | | | | | | {tuning.duration_s:.1f} | |", flush=True)
-    for mode in ("passive", "active"):
-        d, t = np.mean(totals[f"default-{mode}"]), np.mean(totals[f"tuned-{mode}"])
+    print_summary(results)
+
+
+def print_summary(results: dict[str, dict[str, tuple[float, float, int]]]) -> None:
+    """The population means, participants more than 10 % worse than the defaults, and trips on other hardware."""
+    tuned = {label: r for label, r in results.items() if "tuned" in r}
+    own = {label: r for label, r in tuned.items() if " " not in label}  # the simulator's own actuator
+    for i, mode in enumerate(("passive", "active")):
+        d = float(np.mean([r["default"][i] for r in own.values()]))
+        t = float(np.mean([r["tuned"][i] for r in own.values()]))
         print(f"\nsimulated population (presets and draws), {mode}: default {d:.2f} deg, tuned {t:.2f} deg "
               f"({100 * (t / d - 1):+.0f}%)")
-
+    comparable = {label: r for label, r in tuned.items() if r["default"][2] == 0}
+    worse = [f"{label} ({100 * (max(r['tuned'][0] / r['default'][0], r['tuned'][1] / r['default'][1]) - 1):+.0f}%)"
+             for label, r in comparable.items()
+             if r["tuned"][0] > 1.1 * r["default"][0] or r["tuned"][1] > 1.1 * r["default"][1]]
+    print(f"\nmore than 10% worse than the default gains, of the {len(comparable)} plants where those never trip: "
+          f"{len(worse)}{': ' + ', '.join(worse) if worse else ''}")
+    trips_where_defaults_do_not = [label for label, r in comparable.items() if r["tuned"][2] > 0]
+    print(f"tuned gains tripping where the default gains do not: {len(trips_where_defaults_do_not)} "
+          f"{trips_where_defaults_do_not or ''}")
+    other = {label: r for label, r in results.items() if " " in label}
+    if other:
+        refused = [label for label in other if "tuned" not in other[label]]
+        print(f"other hardware ({len(other)} plants): default gains tripped on {sum(r['default'][2] > 0 for r in other.values())}, "
+              f"tuned on {sum(r['tuned'][2] > 0 for r in other.values() if 'tuned' in r)}, tests refused {len(refused)}")
 
 if __name__ == "__main__":
     main()

@@ -75,6 +75,27 @@ def test_an_option_overrides_a_tuned_gain_and_the_file_says_so(data_dir: Path, r
     assert load_tuned(DataLayout(data_dir), "S1", "simulated-leg:nothing") is None
 
 
+def test_a_pump_with_a_wider_deadband_is_tuned_and_the_reference_waits_for_the_relay(
+    data_dir: Path, registry: PluginRegistry, tmp_path: Path
+) -> None:
+    # a pump that stalls below duty 0.25 (the simulator's: 0.15): the probe takes seconds longer
+    params = tmp_path / "deadband.toml"
+    params.write_text("[parameters]\npump_deadband = 0.25\npump_flow_exponent = 1.2\n")
+    base = SessionConfig(participant="P3", participant_id="W3", plant_options={"params": str(params)}, data_dir=data_dir)
+    result = run_tuning(registry, base)
+    assert result.accepted, result.reason
+    assert result.estimate is not None and result.estimate.breakaway_duty > 0.3
+    assert result.path is not None
+    with SessionFile.open(result.path) as session:
+        control = session.control
+    time_s, reference, angle = control["time_s"], control["reference_deg"], control["angle_deg"]
+    # the notional reference holds at the window's foot until the relay starts, and only then rises
+    probing = time_s < 1.0 + 10.0 * (result.estimate.breakaway_duty - 0.02)
+    assert np.all(reference[probing] == reference[0])
+    assert np.max(np.abs(angle - reference)[probing]) < 10.0
+    assert reference.max() == pytest.approx(108.0)
+
+
 def test_irregular_cycles_are_refused_and_give_no_gains(data_dir: Path, registry: PluginRegistry, tmp_path: Path) -> None:
     params = tmp_path / "bursty.toml"
     params.write_text("[parameters]\n" + "".join(f"{k} = {v}\n" for k, v in BURSTY.items()))

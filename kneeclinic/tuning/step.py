@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -58,24 +59,35 @@ CHECKS_FOLDER = "checks"
 
 
 class RelayTestReference(Reference):
-    """The test's notional reference: the hanging angle while it settles, then a smooth rise to the setpoint.
+    """The test's notional reference: the hanging angle until the relay starts, then a smooth rise to the setpoint.
 
     The relay does not track it; it is what the screen shows and what the supervisor's
     tracking-divergence check compares with, so a knee that is where the test expects
-    it is never far from it (the probe starts from the hanging leg).
+    it is never far from it. The rise waits for the relay (``relay_started_s``, read from
+    the test's controller each tick), however long the deadband probe takes: a pump with a
+    larger deadband than the simulator's needs a longer probe, and a rise on a fixed clock
+    ran 16 deg ahead of the knee still probing and tripped the test (measured: a deadband of
+    0.25 instead of 0.15, the test refused at 4.5 s on every participant tried).
     """
 
     kind = "relay-test"
 
-    def __init__(self, start_deg: float, setpoint_deg: float, hold_s: float, rise_s: float = 4.0) -> None:
+    def __init__(
+        self, start_deg: float, setpoint_deg: float, relay_started_s: Callable[[], float], rise_s: float = 4.0
+    ) -> None:
         self.start_deg, self.setpoint_deg = float(start_deg), float(setpoint_deg)
-        self.hold_s, self.rise_s = float(hold_s), float(rise_s)
+        self.rise_s = float(rise_s)
+        self._relay_started_s = relay_started_s
         self.name = f"relay-test-{self.setpoint_deg:g}"
-        self.params = {"start_deg": self.start_deg, "setpoint_deg": self.setpoint_deg, "hold_s": self.hold_s,
-                       "rise_s": self.rise_s}
+        self.params = {"start_deg": self.start_deg, "setpoint_deg": self.setpoint_deg, "rise_s": self.rise_s,
+                       "rise_starts": "with the relay"}
 
     def angle_deg(self, time_s: Any) -> np.ndarray:
-        x = np.clip((np.asarray(time_s, dtype=float) - self.hold_s) / self.rise_s, 0.0, 1.0)
+        times = np.asarray(time_s, dtype=float)
+        started = self._relay_started_s()
+        if not math.isfinite(started):
+            return np.full(times.shape, self.start_deg)
+        x = np.clip((times - started) / self.rise_s, 0.0, 1.0)
         return self.start_deg + (self.setpoint_deg - self.start_deg) * x * x * (3.0 - 2.0 * x)
 
     def bounds_deg(self) -> tuple[float, float]:
@@ -200,7 +212,8 @@ class TuningRun:
             prepared = prepare_session(
                 self.config, self.registry, controller_override=self.controller,
                 reference_override=RelayTestReference(
-                    self.config.safety.safe_range_deg[0], self.settings.setpoint_deg, self.settings.settle_s
+                    self.config.safety.safe_range_deg[0], self.settings.setpoint_deg,
+                    lambda: self.controller.log.relay_started_s,
                 ),
             )
             self.prepared = prepared
