@@ -56,6 +56,21 @@ def test_run_json_writes_a_complete_session_file(data_dir: Path, capsys) -> None
         assert meta["software"]["osqp"] == version("osqp") and meta["software"]["daqp"] == version("daqp")
 
 
+def test_the_data_folder_may_be_given_before_the_command(
+    tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # where the default folder, ./sessions, would be
+    data = tmp_path / "clinic-data"
+    code, out, _ = run_cli(["--data-dir", str(data), "run", "--participant", "P1", "--duration", "1", "--json"], capsys)
+    assert code == 0
+    assert Path(json.loads(out)["file"]).resolve().is_relative_to(data.resolve())
+    assert not (tmp_path / "sessions").exists()
+    # after the command's name it wins, as before
+    code, out, _ = run_cli(["--data-dir", str(data), "run", "--participant", "P1", "--duration", "1", "--json",
+                            "--data-dir", str(tmp_path / "other")], capsys)
+    assert code == 0 and Path(json.loads(out)["file"]).resolve().is_relative_to((tmp_path / "other").resolve())
+
+
 def test_run_out_dir_and_inspect(data_dir: Path, tmp_path: Path, capsys) -> None:
     out_dir = tmp_path / "out"
     code, out, _ = run_cli(["run", "--participant", "P2", "--mode", "active", "--duration", "2", "--json",

@@ -27,21 +27,39 @@ class CliError(Exception):
         self.code = code
 
 
+DEFAULT_DATA_DIR = Path("sessions")
+
+
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """A subcommand's ``--data-dir`` and ``--plugins-dir``, which may also come before its name.
+
+    Their defaults are filled in by :func:`fill_common_defaults` after parsing: a subparser's
+    own default would overwrite what was given before the command (``kneeclinic --data-dir X
+    tune ...`` once wrote into ``./sessions``).
+    """
     parser.add_argument(
         "--data-dir",
         type=Path,
-        default=Path("sessions"),
+        default=argparse.SUPPRESS,
         help="the data folder: participants, session files, models, and plugins/ (default: sessions)",
     )
     parser.add_argument(
         "--plugins-dir",
         type=Path,
         action="append",
-        default=[],
+        default=argparse.SUPPRESS,
         metavar="DIR",
         help="load every *.py plugin in DIR (repeatable); <data dir>/plugins is always loaded",
     )
+
+
+def fill_common_defaults(args: argparse.Namespace) -> argparse.Namespace:
+    """``data_dir`` and ``plugins_dir`` where neither the command nor the line before it gave them."""
+    if not hasattr(args, "data_dir"):
+        args.data_dir = DEFAULT_DATA_DIR
+    if not hasattr(args, "plugins_dir"):
+        args.plugins_dir = []
+    return args
 
 
 def registry_from(args: argparse.Namespace) -> PluginRegistry:

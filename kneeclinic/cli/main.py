@@ -28,7 +28,7 @@ from kneeclinic.cli import (
     train_cmd,
     tune_cmd,
 )
-from kneeclinic.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, CliError
+from kneeclinic.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, CliError, fill_common_defaults
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Knee rehabilitation on a soft pneumatic exoskeleton. With no command: the clinician TUI.",
     )
     parser.add_argument("--version", action="version", version=f"kneeclinic {__version__}")
-    # For the TUI; each subcommand takes its own --data-dir and --plugins-dir after its name.
+    # For the TUI, and for any command (each also takes them after its name).
     parser.add_argument("--data-dir", type=Path, default=argparse.SUPPRESS, help="the data folder (default: sessions)")
     parser.add_argument(
         "--plugins-dir", type=Path, action="append", default=argparse.SUPPRESS, metavar="DIR",
@@ -54,14 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = fill_common_defaults(parser.parse_args(argv))
     try:
         if args.command is None:
             from kneeclinic.tui.app import run_app  # the only place textual is imported
 
-            return run_app(
-                data_dir=getattr(args, "data_dir", Path("sessions")), plugins_dirs=getattr(args, "plugins_dir", [])
-            )
+            return run_app(data_dir=args.data_dir, plugins_dirs=args.plugins_dir)
         return int(args.func(args))
     except CliError as exc:
         print(f"kneeclinic: {exc}", file=sys.stderr)

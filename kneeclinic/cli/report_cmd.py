@@ -26,7 +26,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("participant", metavar="PARTICIPANT", help="the participant's ID")
     parser.add_argument(
-        "--data-dir", type=Path, default=Path("sessions"), help="the data folder (default: sessions)"
+        "--data-dir", type=Path, default=argparse.SUPPRESS, help="the data folder (default: sessions)"
     )
     parser.add_argument(
         "--format", choices=("md", "html"), default=None,
