@@ -3,7 +3,11 @@
 The error is in degrees (reference minus measured angle) and the output is the duty
 command in [-1, 1]. Two details make it behave on a pneumatic actuator:
 - the derivative acts on the measurement (no kick when the reference jumps) and is
-  low-pass filtered with time constant ``derivative_filter_s``;
+  low-pass filtered with time constant ``derivative_filter_s``; ``derivative_weight``
+  ``c`` in [0, 1] moves it onto ``c * reference - angle`` (a two-degree-of-freedom PID:
+  the feedback, and so the loop's stability, is the same for every ``c``). At 1 the
+  derivative acts on the error and helps the knee follow a moving reference instead of
+  braking it; the tuning step's rule sets 1 (``docs/pid-tuning.md``), the defaults keep 0;
 - anti-windup by back-calculation: while the output saturates, the integrator is
   pulled back by ``(saturated - unsaturated) / (ki * tracking_s)``, so it never
   winds up against the |u| <= 1 limit.
@@ -26,6 +30,7 @@ DEFAULT_GAINS: dict[str, float] = {
     "kd": 0.01,  # duty per degree/second, on the measurement
     "derivative_filter_s": 0.03,
     "tracking_s": 0.5,
+    "derivative_weight": 0.0,  # share of the reference in the derivative: 0 on the measurement, 1 on the error
 }
 
 
@@ -40,12 +45,16 @@ class PidController(Controller):
         *,
         derivative_filter_s: float = 0.05,
         tracking_s: float = 0.5,
+        derivative_weight: float = 0.0,
         dt_s: float = 0.02,
     ) -> None:
         if min(kp, ki, kd) < 0:
             raise OptionError("pid: gains kp, ki and kd must be non-negative")
         if derivative_filter_s <= 0 or tracking_s <= 0 or dt_s <= 0:
             raise OptionError("pid: derivative_filter_s, tracking_s and dt must be positive")
+        if not 0.0 <= derivative_weight <= 1.0:
+            raise OptionError(f"pid: derivative_weight must be between 0 and 1, got {derivative_weight:g}")
+        self.derivative_weight = derivative_weight
         self.kp, self.ki, self.kd = kp, ki, kd
         self.derivative_filter_s = derivative_filter_s
         self.tracking_s = tracking_s
@@ -56,15 +65,17 @@ class PidController(Controller):
     def reset(self) -> None:
         self._integral = 0.0
         self._rate_deg_s = 0.0
-        self._last_angle_deg: float | None = None
+        self._last_measured: float | None = None
 
     def compute(self, observation: Observation) -> float:
         angle = observation.angle_deg
-        error = float(observation.reference_deg[0]) - angle
-        if self._last_angle_deg is not None:
-            raw_rate = (angle - self._last_angle_deg) / self.dt_s
+        reference = float(observation.reference_deg[0])
+        error = reference - angle
+        measured = angle - self.derivative_weight * reference
+        if self._last_measured is not None:
+            raw_rate = (measured - self._last_measured) / self.dt_s
             self._rate_deg_s += self._alpha * (raw_rate - self._rate_deg_s)
-        self._last_angle_deg = angle
+        self._last_measured = measured
 
         unsaturated = self.kp * error + self._integral - self.kd * self._rate_deg_s
         duty = min(1.0, max(-1.0, unsaturated))
@@ -79,6 +90,7 @@ class PidController(Controller):
             "kd": self.kd,
             "derivative_filter_s": self.derivative_filter_s,
             "tracking_s": self.tracking_s,
+            "derivative_weight": self.derivative_weight,
         }
 
 
@@ -90,6 +102,7 @@ def make_pid(options: Options, context: ControllerContext) -> PidController:
         options.float("kd", DEFAULT_GAINS["kd"]),
         derivative_filter_s=options.float("derivative_filter_s", DEFAULT_GAINS["derivative_filter_s"]),
         tracking_s=options.float("tracking_s", DEFAULT_GAINS["tracking_s"]),
+        derivative_weight=options.float("derivative_weight", DEFAULT_GAINS["derivative_weight"]),
         dt_s=context.dt_s,
     )
 

@@ -55,15 +55,17 @@ def test_batch_tunes_before_collection_and_lists_the_gains(tmp_path: Path, capsy
     summary = json.loads((out / "summary.json").read_text())
     (entry,) = summary["tuning"]
     assert entry["participant"] == "S1" and entry["accepted"] is True and entry["gains_source"] == "tuned"
-    assert set(entry["gains"]) == {"kp", "ki", "kd"}
+    assert set(entry["gains"]) == {"kp", "ki", "kd", "derivative_weight"}
     collection = out / "participants" / "S1" / "sessions" / "collection" / "passive-g01.h5"
     with SessionFile.open(collection) as session:
         controller = session.metadata["controller"]
     assert controller["gains_source"]["kp"] == "tuned"
     assert controller["settings"]["kp"] == pytest.approx(entry["gains"]["kp"])
+    assert controller["settings"]["derivative_weight"] == entry["gains"]["derivative_weight"] == 1.0
     assert all(r["safety_events"] == 0 for r in summary["collection"] + summary["runs"])  # defaults trip here
     report = (out / "report.md").read_text()
     assert "Collection-PID tuning" in report and f"{entry['gains']['kp']:.4f}" in report
+    assert "| derivative weight |" in report
     # a rerun keeps the tuning record (resume) and gives the same summary entry
     assert main(["batch", str(study), "--out", str(out), "--json"]) == 0
     assert json.loads((out / "summary.json").read_text())["tuning"] == [entry]

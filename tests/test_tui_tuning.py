@@ -41,11 +41,13 @@ async def test_the_tuning_step_proposes_gains_and_stores_them_on_confirmation(da
         await pilot.pause(0.2)  # the dialog is on the stack: let it compose
         text = str(app.screen.query_one("#confirm-text").render())
         assert "default" in text and "tuned" in text and "kp" in text
+        assert "derivative" in text and "on the knee angle" in text and "tuned: on the error" in text
         await pilot.press("enter")
         await pilot.pause()
         assert screen.results["tune"].startswith("stored")
     stored = json.loads((data_dir / "participants" / "T1" / "pid_gains.json").read_text())
-    assert stored and "kp" in json.dumps(stored)
+    gains = next(iter(stored["devices"].values()))["gains"]
+    assert set(gains) == {"kp", "ki", "kd", "derivative_weight"} and gains["derivative_weight"] == 1.0
 
 
 async def test_an_estop_during_the_tuning_test_vents_and_refuses_it(data_dir: Path, registry) -> None:  # type: ignore[no-untyped-def]

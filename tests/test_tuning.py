@@ -16,7 +16,7 @@ from kneeclinic.store.reader import SessionFile
 from kneeclinic.tuning.analysis import InconsistentTest, analyse_relay
 from kneeclinic.tuning.rule import CLAMPS, gains_from_estimate
 from kneeclinic.tuning.step import TUNING_MAX_S, TuningRun, accept_tuning, run_tuning
-from kneeclinic.tuning.store import load_tuned
+from kneeclinic.tuning.store import StoredGains, TunedGainsError, device_key, load_tuned, save_tuned
 
 STRONG = Path(__file__).resolve().parents[1] / "plugins" / "simulated_leg" / "example-strong-actuator.toml"
 BURSTY = {"burst_rate_per_min": 40.0, "burst_amplitude": 0.08, "burst_duration_s": 0.6}
@@ -53,6 +53,8 @@ def test_tuned_gains_track_the_strong_actuator_where_the_defaults_trip(data_dir:
         settings = prepared.metadata["controller"]["settings"]
         assert settings["kp"] == pytest.approx(result.gains.kp)
         assert prepared.metadata["controller"]["gains_source"]["kp"] == "tuned"
+        assert settings["derivative_weight"] == 1.0  # the rule puts the derivative on the error
+        assert prepared.metadata["controller"]["gains_source"]["derivative_weight"] == "tuned"
         # tracking, not just survival: the passive error stays below the defaults' tripped run
         if mode == "passive":
             assert session.rmse_deg < 6.5
@@ -164,7 +166,7 @@ def test_tune_cli_json_and_a_refusal(data_dir: Path, tmp_path: Path, capsys: pyt
                  "--data-dir", str(data_dir), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["accepted"] is True
-    assert set(out["gains"]) == {"kp", "ki", "kd"} and out["duration_s"] <= 60.0
+    assert set(out["gains"]) == {"kp", "ki", "kd", "derivative_weight"} and out["duration_s"] <= 60.0
     assert "reason" not in out
     assert Path(out["stored"]).exists()
 
@@ -178,3 +180,49 @@ def test_tune_cli_json_and_a_refusal(data_dir: Path, tmp_path: Path, capsys: pyt
     assert out["gains"] == {"kp": 0.08, "ki": 0.4, "kd": 0.01}  # nothing stored: the PID's defaults stay
     assert out["stored"] is None
     assert main(["tune", "--participant", "P1", "--participant-id", "bad id", "--data-dir", str(data_dir)]) == 2
+
+
+def test_gains_stored_before_the_derivative_weight_keep_the_derivative_on_the_knee(
+    data_dir: Path, registry: PluginRegistry
+) -> None:
+    # a file written by an earlier version: kp, ki, kd only (tuned with the derivative on the measurement)
+    layout = DataLayout(data_dir)
+    probe = SessionConfig(participant="P1", participant_id="O1", duration_s=1.0, data_dir=data_dir)
+    prepared, _ = run_session(probe, registry)
+    device = device_key("simulated-leg", prepared.plant)
+    save_tuned(layout, "O1", StoredGains(device=device, gains={"kp": 0.07, "ki": 0.35, "kd": 0.02}, tuned_at="then"))
+    prepared, _ = run_session(probe, registry)
+    controller = prepared.metadata["controller"]
+    assert controller["settings"]["kd"] == 0.02 and controller["settings"]["derivative_weight"] == 0.0
+    assert controller["gains_source"]["kd"] == "tuned" and controller["gains_source"]["derivative_weight"] == "default"
+
+    path = layout.participant_dir("O1") / "pid_gains.json"
+    data = json.loads(path.read_text())
+    data["devices"][device]["gains"]["derivative_weight"] = 2.0
+    path.write_text(json.dumps(data))
+    with pytest.raises(TunedGainsError, match=r"gains.derivative_weight' must be a number from 0 to 1, got 2.0"):
+        load_tuned(layout, "O1", device)
+
+
+def test_on_the_heavy_p1_the_tuned_gains_track_better_than_the_defaults_with_the_derivative_on_the_error(
+    data_dir: Path, registry: PluginRegistry
+) -> None:
+    # P1 has the lowest ultimate gain of the presets and the defaults were hand-tuned on it:
+    # the rule's derivative lead, on the measurement, braked its knee on every move of the sine
+    result = run_tuning(registry, SessionConfig(participant="P1", participant_id="H1", data_dir=data_dir))
+    assert result.accepted and result.gains is not None and result.gains.derivative_weight == 1.0
+    accept_tuning(data_dir, result)
+
+    def rmse(mode: str, **options: float) -> float:
+        config = SessionConfig(participant="P1", participant_id="H1", mode=mode, duration_s=30.0, seed=0,  # type: ignore[arg-type]
+                               data_dir=data_dir, controller_options=options)
+        _, session = run_session(config, registry)
+        assert session.safety_trips == 0
+        return session.rmse_deg
+
+    defaults = {"kp": 0.08, "ki": 0.4, "kd": 0.01, "derivative_weight": 0.0}  # every one given: none from the store
+    # measured: passive 3.89 against 4.40 deg, active 0.97 against 1.36; seeds 0-2 spread by 0.1 deg
+    for mode in ("passive", "active"):
+        assert rmse(mode) < 0.95 * rmse(mode, **defaults), mode
+    # the same gains with the derivative back on the measurement: 5.02 deg, worse than the defaults
+    assert rmse("passive", derivative_weight=0.0) > 1.05 * rmse("passive", **defaults)

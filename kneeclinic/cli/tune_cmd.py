@@ -12,6 +12,7 @@ from kneeclinic.participants import ParticipantError, load_participant
 from kneeclinic.safety import SafetyLimits
 from kneeclinic.session import SessionConfig, derive_participant_id
 from kneeclinic.store.ids import DataLayout
+from kneeclinic.tuning.rule import derivative_in_words
 from kneeclinic.tuning.step import accept_tuning, gains_in_use, run_tuning
 
 
@@ -78,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"  deadband (breakaway duty) {e.breakaway_duty:.2f}, Ku {e.ultimate_gain:.4f} duty/deg, "
                   f"Tu {e.ultimate_period_s:.2f} s, delay {e.lag_s:.2f} s, {e.cycles} cycles")
         print(f"  gains ({source}): kp {gains.get('kp', float('nan')):.4f}, ki {gains.get('ki', float('nan')):.4f}, "
-              f"kd {gains.get('kd', float('nan')):.4f}" + (f"; stored in {stored}" if stored else ""))
+              f"kd {gains.get('kd', float('nan')):.4f}, derivative {derivative_in_words(gains.get('derivative_weight', 0.0))}"
+              + (f"; stored in {stored}" if stored else ""))
     if not result.accepted:
         print(f"kneeclinic: tuning refused: {result.reason}", file=sys.stderr)
     return EXIT_OK if result.accepted else EXIT_FAILED

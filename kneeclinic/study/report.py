@@ -165,9 +165,9 @@ def write_report(summary: Mapping[str, Any], plan: StudyPlan, out: Path) -> Path
                 entry["participant"],
                 "accepted" if entry.get("accepted") else "refused: " + str(entry.get("reason", "")),
                 _f(gains.get("kp"), 4), _f(gains.get("ki"), 3), _f(gains.get("kd"), 4),
-                str(entry.get("gains_source", "")), _f(entry.get("duration_s"), 1), f"{_f(low, 1)}-{_f(high, 1)}",
+                _f(gains.get("derivative_weight", 0.0), 1), str(entry.get("gains_source", "")), _f(entry.get("duration_s"), 1), f"{_f(low, 1)}-{_f(high, 1)}",
             ])
-        lines += _table(["participant", "test", "kp", "ki", "kd", "gains used", "test s", "knee range deg"], rows)
+        lines += _table(["participant", "test", "kp", "ki", "kd", "derivative weight", "gains used", "test s", "knee range deg"], rows)
         lines.append("")
 
     lines += ["## The paper's findings on this cohort", ""]

@@ -45,6 +45,7 @@ from kneeclinic.participants import ParticipantError, set_safe_range
 from kneeclinic.session import SessionConfig
 from kneeclinic.tui.base import app_of
 from kneeclinic.tuning.process import tuning_job
+from kneeclinic.tuning.rule import derivative_in_words
 from kneeclinic.tuning.step import TuningResult, TuningRun, accept_tuning, pid_defaults
 from kneeclinic.tui.confirm import ConfirmScreen
 from kneeclinic.tui.widgets import PlotView, SafetyBar, Series
@@ -442,6 +443,8 @@ class CalibrationScreen(Screen[None]):
         new = result.gains.options()
         table = "\n".join(f"  {name}   {source:>14}: {previous.get(name, float('nan')):.4f}   tuned: {new[name]:.4f}"
                           for name in ("kp", "ki", "kd"))
+        table += (f"\n  derivative{source:>9}: {derivative_in_words(previous.get('derivative_weight', 0.0))}"
+                  f"   tuned: {derivative_in_words(new['derivative_weight'])}")
         estimate = result.estimate
         detail = (f"ultimate gain {estimate.ultimate_gain:.3f}/deg, period {estimate.ultimate_period_s:.2f} s, "
                   f"knee {result.knee_range_deg[0]:.0f}-{result.knee_range_deg[1]:.0f} deg in {result.duration_s:.0f} s"

@@ -6,6 +6,7 @@ candidate rules, textbook ones included)::
     kp = KP_PER_KU * Ku
     ki = kp / (TI_PER_LAG * L)
     kd = kp * TD_PER_LAG * L
+    derivative_weight = 1.0   (the derivative acts on the error, not on the measurement)
 
 with ``Ku`` the relay's ultimate gain (duty per degree) and ``L`` the loop's effective
 delay (time from a relay switch to the knee's turning point). Integral and derivative
@@ -13,6 +14,13 @@ times scale with the delay, not with the ultimate period: the period of a heavy,
 slow-swinging leg (P1's 2 s) says little about how much lead the pump needs, and rules
 on the period (Ziegler-Nichols, Tyreus-Luyben, or the same ratios on ``Tu``) either
 tracked at twice the default's error or tripped on the stronger actuator.
+
+The derivative lead the pump needs damps the loop, and on the measurement alone it also
+brakes the knee against every move of the reference: at the collection sine's 19 deg/s
+the tuned ``kd`` opposed the motion with up to 0.36 duty on P1, which tracked 18-37 %
+worse than the default gains. With the derivative on the error (``derivative_weight`` 1,
+a two-degree-of-freedom PID: the same feedback, so the same stability margins) the lead
+helps the knee follow the reference instead (``docs/pid-tuning.md``).
 
 Every gain is then clamped to :data:`CLAMPS` (a factor of about 2.5 around the default
 gains either way, with a floor and ceiling that a clinic never needs to pass); a
@@ -28,7 +36,8 @@ from kneeclinic.tuning.analysis import RelayEstimate
 KP_PER_KU = 1.0
 TI_PER_LAG = 0.6
 TD_PER_LAG = 0.8
-RULE_NAME = "relay: kp = 1.0 Ku, Ti = 0.6 L, Td = 0.8 L"
+DERIVATIVE_WEIGHT = 1.0
+RULE_NAME = "relay: kp = 1.0 Ku, Ti = 0.6 L, Td = 0.8 L, derivative on the error"
 CLAMPS: dict[str, tuple[float, float]] = {"kp": (0.03, 0.2), "ki": (0.15, 1.0), "kd": (0.004, 0.04)}
 """Bounds per gain (kp duty/deg, ki duty/(deg s), kd duty/(deg/s))."""
 
@@ -40,12 +49,23 @@ class TunedGains:
     kp: float
     ki: float
     kd: float
+    derivative_weight: float = DERIVATIVE_WEIGHT
+    """The share of the reference in the derivative term (the PID's ``derivative_weight``)."""
     rule: str = RULE_NAME
     clamped: tuple[str, ...] = ()
 
     def options(self) -> dict[str, float]:
-        """The PID plugin's options (``kp``, ``ki``, ``kd``)."""
-        return {"kp": self.kp, "ki": self.ki, "kd": self.kd}
+        """The PID plugin's options (``kp``, ``ki``, ``kd``, ``derivative_weight``)."""
+        return {"kp": self.kp, "ki": self.ki, "kd": self.kd, "derivative_weight": self.derivative_weight}
+
+
+def derivative_in_words(weight: float) -> str:
+    """What the PID's derivative acts on, for a screen: the knee angle, the error, or a blend."""
+    if weight == 0.0:
+        return "on the knee angle"
+    if weight == 1.0:
+        return "on the error"
+    return f"on the knee angle less {weight:g} of the reference"
 
 
 def gains_from_estimate(estimate: RelayEstimate) -> TunedGains:

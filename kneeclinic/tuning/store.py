@@ -20,8 +20,10 @@ from kneeclinic.jsonio import read_json_object, write_json_atomic
 from kneeclinic.store.ids import DataLayout
 
 PID_CONTROLLER = "pid"
-"""The collection controller's plugin name; its gains are the options ``kp``, ``ki``, ``kd``."""
+"""The collection controller's plugin name; its gains are the options ``kp``, ``ki``, ``kd`` (and ``derivative_weight``)."""
 GAIN_KEYS: tuple[str, ...] = ("kp", "ki", "kd")
+OPTIONAL_GAIN_KEYS: tuple[str, ...] = ("derivative_weight",)
+"""Stored with gains tuned since the rule set them; a file without them keeps the PID's default (0)."""
 GAINS_FILE = "pid_gains.json"
 
 
@@ -83,6 +85,13 @@ def _check_gains(raw: Any, where: str) -> dict[str, float]:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise TunedGainsError(f"{where}: field 'gains.{key}' must be a non-negative number, got {value!r}")
         gains[key] = float(value)
+    for key in OPTIONAL_GAIN_KEYS:
+        if key not in raw:
+            continue
+        value = raw[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+            raise TunedGainsError(f"{where}: field 'gains.{key}' must be a number from 0 to 1, got {value!r}")
+        gains[key] = float(value)
     return gains
 
 
@@ -126,10 +135,10 @@ def resolve_pid_gains(
     """
     added: dict[str, float] = {}
     sources: dict[str, Any] = {}
-    for key in GAIN_KEYS:
+    for key in GAIN_KEYS + OPTIONAL_GAIN_KEYS:
         if key in options or key in shared:
             sources[key] = "option"
-        elif stored is not None:
+        elif stored is not None and key in stored.gains:
             added[key] = stored.gains[key]
             sources[key] = "tuned"
         else:
