@@ -8,12 +8,15 @@ default gains and with the tuned ones, through the real session path. Prints a M
 table: RMSE mean over seeds (degrees), sessions with a safety event, the test's duration
 and knee range, and the tuned gains.
 
+``--participants A,B,...`` adds participants of any kind on the simulator's own actuator
+(a clinical preset, ``random:clinical:SEED``, a participant file), summarised on their own.
+
 ``--hardware`` adds devices the rule was never chosen on: each actuator of :data:`HARDWARE`
 (pumps, motors, tubing and straps built differently from the simulator's) on each of the
 ``--hardware-draws`` random participants (by default random:10-13, draws that the rule's
 choice did not see either).
 
-    python benchmarks/tuning_table.py [--seeds 3] [--draws 5] [--duration 60] [--hardware [--hardware-draws 10:14]]
+    python benchmarks/tuning_table.py [--seeds 3] [--draws 5] [--duration 60] [--participants A,B] [--hardware [--hardware-draws 10:14]]
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--draws", type=int, default=5)
     parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--participants", default="", help="more participants, comma-separated (summarised apart)")
     parser.add_argument("--hardware", action="store_true", help="add every actuator of HARDWARE on other draws")
     parser.add_argument("--hardware-draws", default="10:14", help="random draws START:STOP for --hardware")
     args = parser.parse_args()
@@ -54,6 +58,9 @@ def main() -> None:
     defaults = pid_defaults(registry)
     plants: list[tuple[str, str, dict[str, str]]] = [(p, p, {}) for p in ("P1", "P2", "P3", "P4", "P5", "D0")]
     plants += [(f"random:{s}", f"random:{s}", {}) for s in range(args.draws)]
+    population = [label for label, _, _ in plants]
+    extra = [p.strip() for p in args.participants.split(",") if p.strip()]
+    plants += [(p, p, {}) for p in extra]
     plants += [(f"{p} strong", p, {"params": str(STRONG)}) for p in ("P1", "P3")]
     hardware_dir = tempfile.TemporaryDirectory()
     if args.hardware:
@@ -96,18 +103,28 @@ def main() -> None:
                       f"{tripped} of {2 * args.seeds} | {test[0]} | {test[1]} |", flush=True)
             if not tuning.accepted:
                 print(f"| {label} | refused: {tuning.reason} | | | | | | | {tuning.duration_s:.1f} | |", flush=True)
-    print_summary(results)
+    print_summary(results, population, extra)
 
 
-def print_summary(results: dict[str, dict[str, tuple[float, float, int]]]) -> None:
+def print_summary(
+    results: dict[str, dict[str, tuple[float, float, int]]], population: list[str], extra: list[str]
+) -> None:
     """The population means, participants more than 10 % worse than the defaults, and trips on other hardware."""
     tuned = {label: r for label, r in results.items() if "tuned" in r}
-    own = {label: r for label, r in tuned.items() if " " not in label}  # the simulator's own actuator
-    for i, mode in enumerate(("passive", "active")):
-        d = float(np.mean([r["default"][i] for r in own.values()]))
-        t = float(np.mean([r["tuned"][i] for r in own.values()]))
-        print(f"\nsimulated population (presets and draws), {mode}: default {d:.2f} deg, tuned {t:.2f} deg "
-              f"({100 * (t / d - 1):+.0f}%)")
+    groups = [("simulated population (presets and draws)", population)]
+    if extra:
+        groups.append(("more participants (--participants)", extra))
+    for title, labels in groups:
+        own = {label: tuned[label] for label in labels if label in tuned}
+        if not own:
+            continue
+        for i, mode in enumerate(("passive", "active")):
+            d = float(np.mean([r["default"][i] for r in own.values()]))
+            t = float(np.mean([r["tuned"][i] for r in own.values()]))
+            print(f"\n{title}, {mode}: default {d:.2f} deg, tuned {t:.2f} deg ({100 * (t / d - 1):+.0f}%)")
+    refused_own = [label for label in population + extra if label in results and "tuned" not in results[label]]
+    if refused_own:
+        print(f"tests refused on the simulator's actuator: {len(refused_own)} {refused_own}")
     comparable = {label: r for label, r in tuned.items() if r["default"][2] == 0}
     worse = [f"{label} ({100 * (max(r['tuned'][0] / r['default'][0], r['tuned'][1] / r['default'][1]) - 1):+.0f}%)"
              for label, r in comparable.items()
