@@ -221,8 +221,8 @@ def test_on_the_heavy_p1_the_tuned_gains_track_better_than_the_defaults_with_the
         return session.rmse_deg
 
     defaults = {"kp": 0.08, "ki": 0.4, "kd": 0.01, "derivative_weight": 0.0}  # every one given: none from the store
-    # measured: passive 3.89 against 4.40 deg, active 0.97 against 1.36; seeds 0-2 spread by 0.1 deg
+    # measured: passive 3.91 against 4.40 deg, active 0.96 against 1.36; seeds 0-2 spread by 0.1 deg
     for mode in ("passive", "active"):
         assert rmse(mode) < 0.95 * rmse(mode, **defaults), mode
-    # the same gains with the derivative back on the measurement: 5.02 deg, worse than the defaults
+    # the same gains with the derivative back on the measurement: 4.96 deg, worse than the defaults
     assert rmse("passive", derivative_weight=0.0) > 1.05 * rmse("passive", **defaults)

@@ -20,7 +20,10 @@ brakes the knee against every move of the reference: at the collection sine's 19
 the tuned ``kd`` opposed the motion with up to 0.36 duty on P1, which tracked 18-37 %
 worse than the default gains. With the derivative on the error (``derivative_weight`` 1,
 a two-degree-of-freedom PID: the same feedback, so the same stability margins) the lead
-helps the knee follow the reference instead (``docs/pid-tuning.md``).
+helps the knee follow the reference instead (``docs/pid-tuning.md``). Off the reference's
+path more lead costs little tracking, so the rule takes Td = 1.0 L rather than the 0.8 L
+chosen with the derivative on the measurement: at 0.8 L the strong and fast pumps of the
+benchmark still swung and tripped on some participants, at 1.0 L none did.
 
 Every gain is then clamped to :data:`CLAMPS` (a factor of about 2.5 around the default
 gains either way, with a floor and ceiling that a clinic never needs to pass); a
@@ -35,9 +38,9 @@ from kneeclinic.tuning.analysis import RelayEstimate
 
 KP_PER_KU = 1.0
 TI_PER_LAG = 0.6
-TD_PER_LAG = 0.8
+TD_PER_LAG = 1.0
 DERIVATIVE_WEIGHT = 1.0
-RULE_NAME = "relay: kp = 1.0 Ku, Ti = 0.6 L, Td = 0.8 L, derivative on the error"
+RULE_NAME = "relay: kp = 1.0 Ku, Ti = 0.6 L, Td = 1.0 L, derivative on the error"
 CLAMPS: dict[str, tuple[float, float]] = {"kp": (0.03, 0.2), "ki": (0.15, 1.0), "kd": (0.004, 0.04)}
 """Bounds per gain (kp duty/deg, ki duty/(deg s), kd duty/(deg/s))."""
 
