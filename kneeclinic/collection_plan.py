@@ -317,7 +317,7 @@ class CollectionRun:
             into = step.seconds - self.rest_remaining_s()
         else:
             session = self.progress.session
-            into = session.live.ticks * 0.02 if session is not None else 0.0
+            into = session.live.elapsed_s if session is not None else 0.0
         return self.plan.progress(index, into)
 
     # ------------------------------------------------------------ the clinician's actions

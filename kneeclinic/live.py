@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from kneeclinic.api import CONTROL_PERIOD_S
 from kneeclinic.safety import SafetyEvent, SafetyState
 
 _TIME, _ANGLE, _REFERENCE, _DUTY, _EMG0, _EMG1 = range(6)
@@ -45,6 +46,11 @@ class LiveSnapshot:
     events: tuple[SafetyEvent, ...]
     finished: bool
     status: str
+
+    @property
+    def elapsed_s(self) -> float:
+        """Session seconds behind this snapshot (its ticks at the control period)."""
+        return self.ticks * CONTROL_PERIOD_S
 
 
 def _views(block: NDArray[np.float64], capacity: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -148,6 +154,11 @@ class LiveBuffer:
     def ticks(self) -> int:
         """Ticks pushed so far: one read of the header, no copy and no lock (a progress line needs no more)."""
         return int(self._header[_TICKS])
+
+    @property
+    def elapsed_s(self) -> float:
+        """Session seconds pushed so far (:attr:`ticks` at the control period), for a progress line."""
+        return self.ticks * CONTROL_PERIOD_S
 
     def events_since(self, count: int) -> list[SafetyEvent]:
         """The events after the first ``count`` (what a forwarder has not sent yet)."""

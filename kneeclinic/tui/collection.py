@@ -224,7 +224,7 @@ class CollectionScreen(Screen[None]):
         elif step is not None and step.kind == "rest" and progress.status == "running":
             step_text = f"rest: {run.rest_remaining_s():4.0f} s left (k skips)"
         elif step is not None and session is not None and not run.finished.is_set():
-            step_text = f"{step.label(run.plan.groups)}: {session.live.ticks * 0.02:4.0f} / {step.seconds:.0f} s"
+            step_text = f"{step.label(run.plan.groups)}: {session.live.elapsed_s:4.0f} / {step.seconds:.0f} s"
         else:
             step_text = ""
         self.query_one("#step-status", Static).update(step_text)

@@ -154,7 +154,7 @@ class DeviceScreen(Screen[None]):
         if not snap.ticks:
             status.update(f"{app.device.describe()} — connecting…")
             return
-        status.update(f"[green]connected[/green] {app.device.describe()} — vented, {snap.ticks * 0.02:.0f} s of data")
+        status.update(f"[green]connected[/green] {app.device.describe()} — vented, {snap.elapsed_s:.0f} s of data")
         angle = float(snap.angle_deg[-1])
         ext, flex = (float(v) for v in snap.emg[-1])
         full = 1.0 if monitor.emg_unit == "of MVC" else 50.0

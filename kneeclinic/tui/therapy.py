@@ -213,7 +213,7 @@ def describe_state(snap: LiveSnapshot) -> str:
     angle, ref, duty = snap.angle_deg[-1], snap.reference_deg[-1], snap.duty[-1]
     rmse = f"{snap.running_rmse_deg:5.2f}" if math.isfinite(snap.running_rmse_deg) else "  -  "
     return (  # fits 80 columns with its padding: the duty is never cut off
-        f"t {snap.ticks * 0.02:5.1f} s  angle {angle:5.1f}  reference {ref:5.1f}  RMSE {rmse} deg  duty {duty:+.2f}"
+        f"t {snap.elapsed_s:5.1f} s  angle {angle:5.1f}  reference {ref:5.1f}  RMSE {rmse} deg  duty {duty:+.2f}"
     )
 
 

@@ -104,7 +104,7 @@ class ProcessTuningRun(TuningRun):
 
     def progress(self) -> dict[str, Any]:
         out = dict(self._progress)
-        out["elapsed_s"] = self.live.ticks * 0.02
+        out["elapsed_s"] = self.live.elapsed_s
         out["finished"] = self.finished.is_set()
         return out
 

@@ -303,7 +303,7 @@ class TuningRun:
         """Where the test is: ``phase`` (settle/probe/relay/done), ``elapsed_s``, ``cycles`` of those needed."""
         return {
             "phase": self.controller.phase,
-            "elapsed_s": self.live.ticks * 0.02,
+            "elapsed_s": self.live.elapsed_s,
             "max_s": TUNING_MAX_S,
             "cycles": max(0, len(self.controller.log.upward_switches_s) - 1),
             "cycles_needed": self.settings.cycles,
