@@ -76,20 +76,23 @@ def _read(path: Path) -> dict[str, Any]:
     return devices
 
 
+def _is_number(value: Any) -> bool:
+    """A finite JSON number (``true``/``false`` are not numbers here)."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
 def _check_gains(raw: Any, where: str) -> dict[str, float]:
     if not isinstance(raw, Mapping):
         raise TunedGainsError(f"{where}: field 'gains' must be an object with kp, ki, kd")
     gains: dict[str, float] = {}
     for key in GAIN_KEYS:
         value = raw.get(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        if not (_is_number(value) and value >= 0):
             raise TunedGainsError(f"{where}: field 'gains.{key}' must be a non-negative number, got {value!r}")
         gains[key] = float(value)
-    for key in OPTIONAL_GAIN_KEYS:
-        if key not in raw:
-            continue
+    for key in (k for k in OPTIONAL_GAIN_KEYS if k in raw):
         value = raw[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        if not (_is_number(value) and 0.0 <= value <= 1.0):
             raise TunedGainsError(f"{where}: field 'gains.{key}' must be a number from 0 to 1, got {value!r}")
         gains[key] = float(value)
     return gains
