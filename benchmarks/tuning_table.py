@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kneeclinic.plugins import load_plugins
+from kneeclinic.plugins import PluginRegistry, load_plugins
 from kneeclinic.session import SessionConfig, run_session
 from kneeclinic.tuning.step import pid_defaults, run_tuning
 
@@ -56,65 +56,88 @@ def main() -> None:
     args = parser.parse_args()
     registry = load_plugins()
     defaults = pid_defaults(registry)
-    plants: list[tuple[str, str, dict[str, str]]] = [(p, p, {}) for p in ("P1", "P2", "P3", "P4", "P5", "D0")]
-    plants += [(f"random:{s}", f"random:{s}", {}) for s in range(args.draws)]
-    population = [label for label, _, _ in plants]
-    extra = [p.strip() for p in args.participants.split(",") if p.strip()]
-    plants += [(p, p, {}) for p in extra]
-    plants += [(f"{p} strong", p, {"params": str(STRONG)}) for p in ("P1", "P3")]
-    hardware_dir = tempfile.TemporaryDirectory()
+    with tempfile.TemporaryDirectory() as tmp:
+        actuators = Path(tmp) / "actuators"
+        actuators.mkdir()
+        plants, groups = plant_list(args, actuators)
+        run_table(registry, defaults, plants, groups, args.seeds, args.duration, Path(tmp))
+
+
+Plant = tuple[str, str, dict[str, str]]
+"""A row's label, the participant, and the simulated leg's options."""
+
+
+def plant_list(args: argparse.Namespace, folder: Path) -> tuple[list[Plant], dict[str, list[str]]]:
+    """Every plant of the run, and the labels of each group the summary reports apart.
+
+    Groups: ``population`` (the presets and draws), ``extra`` (``--participants``) and
+    ``hardware`` (the strong presets and, with ``--hardware``, every actuator of
+    :data:`HARDWARE`, whose parameter files are written into ``folder``).
+    """
+    population: list[Plant] = [(p, p, {}) for p in ("P1", "P2", "P3", "P4", "P5", "D0")]
+    population += [(f"random:{s}", f"random:{s}", {}) for s in range(args.draws)]
+    extra: list[Plant] = [(p.strip(), p.strip(), {}) for p in args.participants.split(",") if p.strip()]
+    hardware: list[Plant] = [(f"{p} strong", p, {"params": str(STRONG)}) for p in ("P1", "P3")]
     if args.hardware:
         start, stop = (int(x) for x in args.hardware_draws.split(":"))
         for name, parameters in HARDWARE.items():
-            params = Path(hardware_dir.name) / f"{name.replace(' ', '-')}.toml"
+            params = folder / f"{name.replace(' ', '-')}.toml"
             params.write_text("[parameters]\n" + "".join(f"{k} = {v}\n" for k, v in parameters.items()))
-            plants += [(f"random:{s} {name}", f"random:{s}", {"params": str(params)}) for s in range(start, stop)]
+            hardware += [(f"random:{s} {name}", f"random:{s}", {"params": str(params)}) for s in range(start, stop)]
+    groups = {name: [label for label, _, _ in rows] for name, rows in
+              (("population", population), ("extra", extra), ("hardware", hardware))}
+    return population + extra + hardware, groups
+
+
+def run_table(
+    registry: PluginRegistry, defaults: dict[str, float], plants: list[Plant], groups: dict[str, list[str]],
+    seeds: int, duration_s: float, tmp: Path,
+) -> None:
+    """Tune each plant, run its sessions with both gain sets, print the rows, then the summary."""
     print("| participant | gains | kp | ki | kd | passive RMSE | active RMSE | sessions tripped | test s | knee range deg |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     results: dict[str, dict[str, tuple[float, float, int]]] = {}
     """label -> gains name -> (passive RMSE, active RMSE, sessions tripped)"""
-    with tempfile.TemporaryDirectory() as tmp:
-        for label, participant, options in plants:
-            pid = label.replace(":", "-").replace(" ", "-")
-            base = SessionConfig(participant=participant, participant_id=pid, plant_options=options, data_dir=Path(tmp))
-            tuning = run_tuning(registry, base)
-            rows = [("default", defaults)]
-            if tuning.accepted and tuning.gains is not None:
-                rows.append(("tuned", tuning.gains.options()))
-            for name, gains in rows:
-                rmse: dict[str, list[float]] = {"passive": [], "active": []}
-                tripped = 0
-                for mode in ("passive", "active"):
-                    for seed in range(args.seeds):
-                        config = SessionConfig(
-                            participant=participant, participant_id=pid, plant_options=options, mode=mode,  # type: ignore[arg-type]
-                            duration_s=args.duration, seed=seed, data_dir=Path(tmp), controller_options=gains,
-                        )
-                        _, result = run_session(config, registry)
-                        rmse[mode].append(result.rmse_deg)
-                        tripped += result.safety_trips > 0
-                results.setdefault(label, {})[name] = (float(np.mean(rmse["passive"])), float(np.mean(rmse["active"])), tripped)
-                test = (f"{tuning.duration_s:.1f}", f"{tuning.knee_range_deg[0]:.1f}-{tuning.knee_range_deg[1]:.1f}")
-                if name == "default":
-                    test = ("", "")
-                status = name if name == "default" or tuning.accepted else f"refused: {tuning.reason}"
-                print(f"| {label} | {status} | {gains['kp']:.4f} | {gains['ki']:.3f} | {gains['kd']:.4f} | "
-                      f"{np.mean(rmse['passive']):.2f} | {np.mean(rmse['active']):.2f} | "
-                      f"{tripped} of {2 * args.seeds} | {test[0]} | {test[1]} |", flush=True)
-            if not tuning.accepted:
-                print(f"| {label} | refused: {tuning.reason} | | | | | | | {tuning.duration_s:.1f} | |", flush=True)
-    print_summary(results, population, extra)
+    for label, participant, options in plants:
+        pid = label.replace(":", "-").replace(" ", "-")
+        base = SessionConfig(participant=participant, participant_id=pid, plant_options=options, data_dir=tmp)
+        tuning = run_tuning(registry, base)
+        rows = [("default", defaults)]
+        if tuning.accepted and tuning.gains is not None:
+            rows.append(("tuned", tuning.gains.options()))
+        for name, gains in rows:
+            rmse: dict[str, list[float]] = {"passive": [], "active": []}
+            tripped = 0
+            for mode in ("passive", "active"):
+                for seed in range(seeds):
+                    config = SessionConfig(
+                        participant=participant, participant_id=pid, plant_options=options, mode=mode,  # type: ignore[arg-type]
+                        duration_s=duration_s, seed=seed, data_dir=tmp, controller_options=gains,
+                    )
+                    _, result = run_session(config, registry)
+                    rmse[mode].append(result.rmse_deg)
+                    tripped += result.safety_trips > 0
+            results.setdefault(label, {})[name] = (float(np.mean(rmse["passive"])), float(np.mean(rmse["active"])), tripped)
+            test = (f"{tuning.duration_s:.1f}", f"{tuning.knee_range_deg[0]:.1f}-{tuning.knee_range_deg[1]:.1f}")
+            if name == "default":
+                test = ("", "")
+            status = name if name == "default" or tuning.accepted else f"refused: {tuning.reason}"
+            print(f"| {label} | {status} | {gains['kp']:.4f} | {gains['ki']:.3f} | {gains['kd']:.4f} | "
+                  f"{np.mean(rmse['passive']):.2f} | {np.mean(rmse['active']):.2f} | "
+                  f"{tripped} of {2 * seeds} | {test[0]} | {test[1]} |", flush=True)
+        if not tuning.accepted:
+            print(f"| {label} | refused: {tuning.reason} | | | | | | | {tuning.duration_s:.1f} | |", flush=True)
+    print_summary(results, groups)
 
 
-def print_summary(
-    results: dict[str, dict[str, tuple[float, float, int]]], population: list[str], extra: list[str]
-) -> None:
+def print_summary(results: dict[str, dict[str, tuple[float, float, int]]], groups: dict[str, list[str]]) -> None:
     """The population means, participants more than 10 % worse than the defaults, and trips on other hardware."""
     tuned = {label: r for label, r in results.items() if "tuned" in r}
-    groups = [("simulated population (presets and draws)", population)]
+    population, extra = groups["population"], groups["extra"]
+    means = [("simulated population (presets and draws)", population)]
     if extra:
-        groups.append(("more participants (--participants)", extra))
-    for title, labels in groups:
+        means.append(("more participants (--participants)", extra))
+    for title, labels in means:
         own = {label: tuned[label] for label in labels if label in tuned}
         if not own:
             continue
@@ -134,7 +157,7 @@ def print_summary(
     trips_where_defaults_do_not = [label for label, r in comparable.items() if r["tuned"][2] > 0]
     print(f"tuned gains tripping where the default gains do not: {len(trips_where_defaults_do_not)} "
           f"{trips_where_defaults_do_not or ''}")
-    other = {label: r for label, r in results.items() if " " in label}
+    other = {label: results[label] for label in groups["hardware"] if label in results}
     if other:
         refused = [label for label in other if "tuned" not in other[label]]
         print(f"other hardware ({len(other)} plants): default gains tripped on {sum(r['default'][2] > 0 for r in other.values())}, "
